@@ -1,0 +1,1 @@
+"""loglio2_ros.io"""
