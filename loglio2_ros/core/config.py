@@ -1,0 +1,414 @@
+"""The one typed configuration of loglio2_ros: defaults in code, ROS 2 params YAML with the anchors' dotted names.
+
+Groups and key names follow LOG-LIO2 / PV-LIO / FAST-LIO2 (`common.lid_topic`, `mapping.voxel_size`,
+`noise_model.ranging_cov`, `cov_incremental.normal_cov_incre_min`, ...) so their users recognise them;
+keys that only this implementation has live in the groups `odometry`, `normal` and `publish`.
+Units as in the reference YAML: `noise_model.ranging_cov` is sigma_d in metres, `noise_model.angle_cov` is
+sigma_omega in degrees (converted to radians by `Config.sigma_omega_rad`), `cov_scale.*` are variances in m^2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
+# integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
+LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
+MODES = ("loglio2", "log2i", "pvlio")
+
+
+class ConfigError(ValueError):
+    """An invalid parameter: the message names the key and what is allowed."""
+
+
+def _meta(doc: str, check: Optional[Callable[[Any], Optional[str]]] = None) -> dict:
+    return {"doc": doc, "check": check}
+
+
+def _positive(v):
+    return None if v > 0 else "must be > 0"
+
+
+def _non_negative(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+def _range(lo, hi):
+    def check(v):
+        return None if lo <= v <= hi else f"must be in [{lo}, {hi}]"
+    return check
+
+
+def _choice(options):
+    def check(v):
+        return None if v in options else f"must be one of {', '.join(map(str, options))}"
+    return check
+
+
+def _length(n):
+    def check(v):
+        return None if len(v) == n else f"must have {n} values, got {len(v)}"
+    return check
+
+
+def _rotation(v):
+    if len(v) != 9:
+        return f"must have 9 values (row-major 3x3), got {len(v)}"
+    R = np.asarray(v, dtype=float).reshape(3, 3)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+        return "must be a rotation matrix (orthonormal, det +1), row-major"
+    return None
+
+
+def _layer_sizes(v):
+    if not v:
+        return "must have at least one value"
+    return None if all(int(x) >= 1 for x in v) else "all values must be >= 1"
+
+
+@dataclass
+class Common:
+    lid_topic: str = field(default="/velodyne_points", metadata=_meta("LiDAR topic (sensor_msgs/PointCloud2)"))
+    imu_topic: str = field(default="/handsfree/imu", metadata=_meta("IMU topic (sensor_msgs/Imu)"))
+    lidar_time_offset: float = field(
+        default=0.0, metadata=_meta("seconds added to the scan header stamp (e.g. -0.1 when stamps mark the scan end)"))
+    time_sync_en: bool = field(default=False, metadata=_meta("accepted for compatibility; no software time sync is done"))
+
+
+@dataclass
+class Preprocess:
+    lidar_type: str = field(default="auto", metadata=_meta(
+        "point layout: auto|velodyne|ouster|hesai|livox|generic, or the reference's integers 1 Livox, 2 Velodyne, 3 Ouster",
+        _choice(LIDAR_TYPES)))
+    scan_line: int = field(default=32, metadata=_meta("number of rings (range-image rows)", _range(1, 256)))
+    scan_rate: float = field(default=10.0, metadata=_meta("sweeps per second (Hz)", _positive))
+    Horizon_SCAN: int = field(default=1800, metadata=_meta("range-image columns for Ring FALS", _range(16, 8192)))
+    blind: float = field(default=2.0, metadata=_meta("minimum range in metres", _non_negative))
+    max_range: float = field(default=200.0, metadata=_meta("maximum range in metres", _positive))
+    point_filter_num: int = field(default=4, metadata=_meta("keep every n-th point", _range(1, 1000)))
+
+
+@dataclass
+class Mapping:
+    down_sample_size: float = field(default=0.4, metadata=_meta("voxel-grid leaf of the scan downsampling (m); 0 disables",
+                                                                _non_negative))
+    max_iteration: int = field(default=3, metadata=_meta("iEKF iterations", _range(1, 20)))
+    voxel_size: float = field(default=1.6, metadata=_meta("root voxel edge (m)", _positive))
+    max_layer: int = field(default=3, metadata=_meta("octree layers below the root (leaf = voxel_size / 2^max_layer)",
+                                                     _range(0, 6)))
+    layer_point_size: List[int] = field(default_factory=lambda: [5, 5, 5, 5, 5],
+                                        metadata=_meta("points a voxel of each layer needs before its plane is fitted",
+                                                       _layer_sizes))
+    plannar_threshold: float = field(default=0.01, metadata=_meta("plane if lambda_min < this (m^2)", _positive))
+    max_points_size: int = field(default=1000, metadata=_meta("n_max: a voxel is frozen at this many points",
+                                                              _range(10, 1_000_000)))
+    det_range: float = field(default=100.0, metadata=_meta("voxels farther than this from the robot are dropped (m)",
+                                                          _positive))
+    extrinsic_T: List[float] = field(default_factory=lambda: [0.27255, -0.00053, 0.17954],
+                                     metadata=_meta("LiDAR position in the IMU frame (m)", _length(3)))
+    extrinsic_R: List[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                                     metadata=_meta("LiDAR rotation in the IMU frame, row-major 3x3", _rotation))
+
+
+@dataclass
+class NoiseModel:
+    ranging_cov: float = field(default=0.04, metadata=_meta("sigma_d, range noise standard deviation (m)", _positive))
+    angle_cov: float = field(default=0.1, metadata=_meta("sigma_omega, bearing noise standard deviation (deg)", _positive))
+    acc_cov: float = field(default=3.7686306102624571e-02, metadata=_meta("accelerometer noise (Q block)", _positive))
+    gyr_cov: float = field(default=2.3417543020438883e-03, metadata=_meta("gyroscope noise (Q block)", _positive))
+    b_acc_cov: float = field(default=1.1416642385952368e-03, metadata=_meta("accelerometer bias random walk (Q block)",
+                                                                           _positive))
+    b_gyr_cov: float = field(default=1.4428407712885209e-05, metadata=_meta("gyroscope bias random walk (Q block)",
+                                                                           _positive))
+
+
+@dataclass
+class CovScale:
+    roughness_cov_scale: float = field(default=0.005, metadata=_meta(
+        "eta: roughness variance scale (m^2), sigma_o^2 = eta sin^2(beta), eq. (4)", _non_negative))
+    incident_cov_scale: float = field(default=0.5, metadata=_meta("kappa: scale of the incidence variance, eq. (3)",
+                                                                   _non_negative))
+    incident_cov_max: float = field(default=0.005, metadata=_meta("clamp of the incidence variance (m^2)", _non_negative))
+
+
+@dataclass
+class CovIncremental:
+    lambda_cov_threshold: float = field(default=0.001, metadata=_meta("tau_lambda, eigenvalue increment test (eq. 9)",
+                                                                       _positive))
+    normal_cov_threshold: float = field(default=0.001, metadata=_meta("tau_n, normal increment test (eq. 14)", _positive))
+    normal_cov_incre_min: int = field(default=200, metadata=_meta("n_min: LUFA only above this many points",
+                                                                  _range(6, 10_000_000)))
+    normal_cov_update_interval: int = field(default=100, metadata=_meta("n_ctn: rigorous recompute after this many LUFA steps",
+                                                                        _range(1, 10_000_000)))
+
+
+@dataclass
+class Normal:
+    compute_normal: bool = field(default=True, metadata=_meta("Ring FALS normals (roughness term, plane orientation)"))
+    check_normal: bool = field(default=True, metadata=_meta("reject planes whose normal faces away from the sensor"))
+
+
+@dataclass
+class Odometry:
+    mode: str = field(default="loglio2", metadata=_meta(
+        "loglio2 (full model + LUFA) | log2i (full model, rigorous planes) | pvlio (range + bearing, rigorous)",
+        _choice(MODES)))
+    undistort: bool = field(default=True, metadata=_meta("motion-compensate each sweep with the IMU"))
+    init_imu_samples: int = field(default=20, metadata=_meta("IMU samples averaged at the static initialisation",
+                                                             _range(5, 100000)))
+    max_gyro: float = field(default=10.0, metadata=_meta("IMU samples with |omega_axis| above this (rad/s) are dropped",
+                                                         _positive))
+    imu_max_gap: float = field(default=0.05, metadata=_meta("an IMU gap longer than this (s) is logged and inflates P",
+                                                            _positive))
+    imu_wait: float = field(default=0.5, metadata=_meta(
+        "how long a scan newer than the newest IMU sample waits for IMU data (s of sensor time)", _non_negative))
+    max_velocity: float = field(default=50.0, metadata=_meta("divergence guard: |v| above this (m/s) resets", _positive))
+    degeneracy_threshold: float = field(default=0.01, metadata=_meta(
+        "a scan is degenerate when the weakest position direction of the information matrix is below this fraction "
+        "of the strongest", _range(0.0, 1.0)))
+
+
+@dataclass
+class Publish:
+    path_en: bool = field(default=True, metadata=_meta("publish /path"))
+    scan_publish_en: bool = field(default=True, metadata=_meta("publish /cloud_registered"))
+    dense_publish_en: bool = field(default=False, metadata=_meta("registered cloud: all undistorted points, else downsampled"))
+    pub_voxel_map: bool = field(default=True, metadata=_meta("publish /planes (MarkerArray)"))
+    publish_max_voxel_layer: int = field(default=1, metadata=_meta("publish planes of layers 0..this", _range(0, 6)))
+    planes_rate: float = field(default=1.0, metadata=_meta("maximum /planes publish rate (Hz)", _positive))
+    scan_queue_size: int = field(default=5, metadata=_meta("scans waiting for the worker; the oldest is dropped and counted",
+                                                           _range(1, 1000)))
+    odom_frame: str = field(default="camera_init", metadata=_meta("odometry (world) frame id"))
+    body_frame: str = field(default="body", metadata=_meta("IMU (body) frame id"))
+
+
+GROUPS = {
+    "common": Common,
+    "preprocess": Preprocess,
+    "mapping": Mapping,
+    "noise_model": NoiseModel,
+    "cov_scale": CovScale,
+    "cov_incremental": CovIncremental,
+    "normal": Normal,
+    "odometry": Odometry,
+    "publish": Publish,
+}
+
+
+@dataclass
+class ParamSpec:
+    name: str  # dotted, e.g. mapping.voxel_size
+    default: Any
+    type: type  # bool, int, float, str, list
+    item_type: Optional[type]  # for lists
+    doc: str
+
+
+@dataclass
+class Config:
+    common: Common = field(default_factory=Common)
+    preprocess: Preprocess = field(default_factory=Preprocess)
+    mapping: Mapping = field(default_factory=Mapping)
+    noise_model: NoiseModel = field(default_factory=NoiseModel)
+    cov_scale: CovScale = field(default_factory=CovScale)
+    cov_incremental: CovIncremental = field(default_factory=CovIncremental)
+    normal: Normal = field(default_factory=Normal)
+    odometry: Odometry = field(default_factory=Odometry)
+    publish: Publish = field(default_factory=Publish)
+
+    # ---- derived values, resolved in one place ----
+    @property
+    def sigma_omega_rad(self) -> float:
+        return math.radians(self.noise_model.angle_cov)
+
+    @property
+    def extrinsic(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(R_LI, t_LI): the LiDAR pose in the IMU frame."""
+        R = np.asarray(self.mapping.extrinsic_R, dtype=float).reshape(3, 3)
+        return R, np.asarray(self.mapping.extrinsic_T, dtype=float)
+
+    # ---- flat (dotted) view ----
+    def flat(self) -> Dict[str, Any]:
+        out = {}
+        for g in GROUPS:
+            grp = getattr(self, g)
+            for f in dataclasses.fields(grp):
+                v = getattr(grp, f.name)
+                out[f"{g}.{f.name}"] = list(v) if isinstance(v, list) else v
+        return out
+
+    def replace(self, **dotted: Any) -> "Config":
+        """A copy with some dotted keys changed: cfg.replace(**{'mapping.voxel_size': 1.0})."""
+        flat = self.flat()
+        flat.update(dotted)
+        return Config.from_flat(flat)
+
+    @staticmethod
+    def from_flat(values: Dict[str, Any], source: str = "parameters") -> "Config":
+        """Build and validate from dotted keys; unknown keys and wrong types raise ConfigError."""
+        specs = {s.name: s for s in param_specs()}
+        cfg = Config()
+        errors = []
+        for key, raw in values.items():
+            spec = specs.get(key)
+            if spec is None:
+                close = difflib.get_close_matches(key, specs.keys(), n=1, cutoff=0.6)
+                hint = f" (did you mean '{close[0]}'?)" if close else ""
+                errors.append(f"unknown parameter '{key}' in {source}{hint}")
+                continue
+            try:
+                value = _coerce(spec, raw)
+            except ConfigError as e:
+                errors.append(str(e))
+                continue
+            group, name = key.split(".", 1)
+            setattr(getattr(cfg, group), name, value)
+        if not errors:
+            errors.extend(cfg._check_ranges())
+        if errors:
+            raise ConfigError("; ".join(errors))
+        return cfg
+
+    def _check_ranges(self) -> List[str]:
+        errors = []
+        for g in GROUPS:
+            grp = getattr(self, g)
+            for f in dataclasses.fields(grp):
+                check = f.metadata.get("check")
+                if check is not None:
+                    msg = check(getattr(grp, f.name))
+                    if msg:
+                        errors.append(f"{g}.{f.name} = {getattr(grp, f.name)!r} {msg}")
+        if self.preprocess.max_range <= self.preprocess.blind:
+            errors.append("preprocess.max_range must be larger than preprocess.blind")
+        return errors
+
+    @staticmethod
+    def from_yaml(path, overrides: Optional[Dict[str, Any]] = None, node_name: Optional[str] = None) -> "Config":
+        flat = load_params_yaml(path, node_name=node_name)
+        if overrides:
+            flat.update(overrides)
+        return Config.from_flat(flat, source=str(path))
+
+    def to_yaml(self, node_name: str = "/**") -> str:
+        import yaml
+
+        nested: Dict[str, Dict[str, Any]] = {}
+        for key, v in self.flat().items():
+            g, n = key.split(".", 1)
+            nested.setdefault(g, {})[n] = v
+        return yaml.safe_dump({node_name: {"ros__parameters": nested}}, sort_keys=False, default_flow_style=None)
+
+
+def _coerce(spec: ParamSpec, raw: Any) -> Any:
+    key = spec.name
+    if spec.name == "preprocess.lidar_type":
+        if isinstance(raw, bool):
+            raise ConfigError(f"{key}: expected a name or an integer, got {raw!r}")
+        if isinstance(raw, (int, np.integer)):
+            if int(raw) not in LIDAR_TYPE_CODES:
+                raise ConfigError(f"{key} = {raw} is unknown; allowed: {', '.join(LIDAR_TYPES)} or the integers "
+                                  f"{sorted(LIDAR_TYPE_CODES)} ({LIDAR_TYPE_CODES})")
+            return LIDAR_TYPE_CODES[int(raw)]
+        if isinstance(raw, str):
+            name = raw.strip().lower()
+            if name not in LIDAR_TYPES:
+                raise ConfigError(f"{key} = '{raw}' is unknown; allowed: {', '.join(LIDAR_TYPES)} "
+                                  f"or the integers 1 (Livox), 2 (Velodyne), 3 (Ouster)")
+            return name
+        raise ConfigError(f"{key}: expected a name or an integer, got {type(raw).__name__}")
+    return _coerce_value(key, spec.type, spec.item_type, raw)
+
+
+def _coerce_value(key: str, typ: type, item_type: Optional[type], raw: Any) -> Any:
+    tname = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list"}[typ]
+    if typ is bool:
+        if isinstance(raw, (bool, np.bool_)):
+            return bool(raw)
+        raise ConfigError(f"{key}: expected {tname} (true/false), got {raw!r}")
+    if typ is int:
+        if isinstance(raw, (int, np.integer)) and not isinstance(raw, bool):
+            return int(raw)
+        if isinstance(raw, float) and raw.is_integer():
+            return int(raw)
+        raise ConfigError(f"{key}: expected {tname}, got {raw!r}")
+    if typ is float:
+        if isinstance(raw, (int, float, np.integer, np.floating)) and not isinstance(raw, bool):
+            v = float(raw)
+            if math.isnan(v):
+                raise ConfigError(f"{key}: NaN is not allowed")
+            return v
+        raise ConfigError(f"{key}: expected {tname}, got {raw!r}")
+    if typ is str:
+        if isinstance(raw, str):
+            return raw
+        raise ConfigError(f"{key}: expected {tname}, got {raw!r}")
+    if typ is list:
+        if isinstance(raw, (list, tuple, np.ndarray)):
+            return [_coerce_value(f"{key}[{i}]", item_type, None, x) for i, x in enumerate(raw)]
+        raise ConfigError(f"{key}: expected {tname}, got {raw!r}")
+    raise ConfigError(f"{key}: unsupported type")
+
+
+def param_specs() -> List[ParamSpec]:
+    """Every parameter with its default, type and description (the node declares these)."""
+    specs = []
+    for g, cls in GROUPS.items():
+        inst = cls()
+        hints = {f.name: f for f in dataclasses.fields(cls)}
+        for name, f in hints.items():
+            default = getattr(inst, name)
+            ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+            if ann.startswith("List[int]"):
+                typ, item = list, int
+            elif ann.startswith("List[float]"):
+                typ, item = list, float
+            else:
+                typ, item = {"bool": bool, "int": int, "float": float, "str": str}[ann], None
+            specs.append(ParamSpec(f"{g}.{name}", default, typ, item, f.metadata.get("doc", "")))
+    return specs
+
+
+def _flatten(prefix: str, node: Any, out: Dict[str, Any]) -> None:
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = node
+
+
+def load_params_yaml(path, node_name: Optional[str] = None) -> Dict[str, Any]:
+    """Dotted parameters from a ROS 2 params file (`/**:` or `<node>:` -> `ros__parameters:` -> groups).
+
+    A file without `ros__parameters` (groups at the top level, like a ROS 1 config) is accepted too.
+    """
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"parameter file not found: {p}")
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{p}: expected a mapping at the top level")
+    params: Dict[str, Any] = {}
+    sections = [(k, v) for k, v in doc.items() if isinstance(v, dict) and "ros__parameters" in v]
+    if sections:
+        for k, v in sections:
+            name = str(k).lstrip("/")
+            if k in ("/**", "**") or node_name is None or name == node_name or name.endswith("/" + node_name):
+                _flatten("", v["ros__parameters"] or {}, params)
+    else:
+        _flatten("", doc, params)
+    params.pop("use_sim_time", None)  # a ROS parameter every node has; not ours
+    return params
