@@ -1,0 +1,163 @@
+"""`loglio2`: the command line of loglio2_ros (demo, sim, replay, eval, bench).
+
+Heavy imports happen inside each command so `loglio2 --help` is instant. Every command returns an exit
+code; expected failures (a missing bag, a wrong topic, a bad parameter) print one line, no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import List, Optional
+
+EXAMPLES = """examples:
+  loglio2 demo                                   simulate a short street recording, run odometry, print ATE
+  loglio2 sim --scene street --duration 30 --out out/street
+  loglio2 replay out/street/bag --offline --params out/street/params.yaml --gt out/street/groundtruth.tum \\
+                 --out-tum est.tum --json summary.json --plot run.png
+  loglio2 replay out/street/bag --params out/street/params.yaml --record outputs.mcap   (through the ROS 2 node)
+  loglio2 eval out/street/groundtruth.tum est.tum
+  loglio2 bench lufa --plot lufa.png             the paper's LUFA simulation (Fig. 5, 6)
+  loglio2 bench pipeline --json pipeline.json    per-stage timing
+  loglio2 bench peers                            KISS-ICP, RKO-LIO, GenZ-LIO side by side (pip install '.[bench]')
+"""
+
+SCENES = ("street", "indoor", "campus", "tunnel")
+LIDARS = ("hdl32", "vlp16", "os1-64")
+MODES = ("loglio2", "log2i", "pvlio")
+
+
+def _add_sim_args(p: argparse.ArgumentParser, duration: float) -> None:
+    p.add_argument("--scene", choices=SCENES, default="street")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=duration, help="seconds (default %(default)s)")
+    p.add_argument("--lidar", choices=LIDARS, default="hdl32")
+    p.add_argument("--imu-in-g", dest="imu_in_g", action="store_true", help="accelerometer in g (like Livox)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="loglio2", description="LOG-LIO2 LiDAR-inertial odometry: simulate, replay, evaluate, benchmark.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="simulate a short recording, run the odometry, print ATE and timing")
+    _add_sim_args(p, duration=20.0)
+    p.add_argument("--out", default="demo_out", help="output directory (default %(default)s)")
+    p.add_argument("--mode", choices=MODES, default="loglio2")
+
+    p = sub.add_parser("sim", help="write a synthetic recording: bag, groundtruth.tum, params.yaml")
+    _add_sim_args(p, duration=30.0)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default="mcap")
+
+    p = sub.add_parser("replay", help="run a recording through the pipeline (--offline) or through the ROS 2 node")
+    p.add_argument("bag", help="ROS 2 bag directory (sqlite3/mcap) or ROS 1 .bag")
+    p.add_argument("--params", help="ROS 2 params YAML (default: built-in defaults)")
+    p.add_argument("--offline", action="store_true", help="no ROS: feed the pipeline directly")
+    p.add_argument("--out-tum", dest="out_tum", help="write the body trajectory (TUM)")
+    p.add_argument("--gt", help="ground truth TUM: ATE goes into the summary")
+    p.add_argument("--json", help="write the summary JSON here")
+    p.add_argument("--plot", help="write a trajectory / timing PNG here")
+    p.add_argument("--mode", choices=MODES, help="override odometry.mode")
+    p.add_argument("--lidar-topic", dest="lidar_topic", help="override common.lid_topic")
+    p.add_argument("--imu-topic", dest="imu_topic", help="override common.imu_topic")
+    p.add_argument("--no-undistort", dest="no_undistort", action="store_true", help="disable motion compensation")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any parameter, e.g. --set mapping.voxel_size=1.0 (repeatable)")
+    p.add_argument("--record", help="(node replay) write the node's outputs into this bag (.mcap)")
+    p.add_argument("--rate", type=float, help="(node replay) paced replay at R x real time with /clock")
+    p.add_argument("--no-progress", dest="no_progress", action="store_true", help="no progress bar")
+
+    p = sub.add_parser("eval", help="ATE / relative drift of an estimate against ground truth (TUM files)")
+    p.add_argument("gt")
+    p.add_argument("est")
+    p.add_argument("--json", help="also write the metrics here")
+
+    p = sub.add_parser("bench", help="benchmarks printing figures and JSON")
+    bsub = p.add_subparsers(dest="bench", metavar="BENCH")
+    b = bsub.add_parser("lufa", help="LUFA vs rigorous plane covariance (paper §VII-B)")
+    b.add_argument("--json")
+    b.add_argument("--plot")
+    b.add_argument("--seed", type=int, default=0)
+    b = bsub.add_parser("pipeline", help="per-stage timing of the offline pipeline")
+    b.add_argument("--json")
+    b.add_argument("--plot")
+    b.add_argument("--bag", help="use this recording instead of simulating one")
+    b.add_argument("--params")
+    b.add_argument("--duration", type=float, default=60.0)
+    b.add_argument("--quick", action="store_true", help="shorter runs (smoke test)")
+    b = bsub.add_parser("peers", help="ours vs KISS-ICP, RKO-LIO, GenZ-LIO on the same recordings")
+    b.add_argument("--json")
+    b.add_argument("--scenes", default="street,tunnel")
+    b.add_argument("--duration", type=float, default=30.0)
+    b = bsub.add_parser("longrun", help="RSS and per-scan time in 1-minute buckets over a long run")
+    b.add_argument("--json")
+    b.add_argument("--duration", type=float, default=600.0)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="[%(levelname)s] %(name)s: %(message)s")
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return _dispatch(args, parser)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except UserError as e:
+        print(f"loglio2 {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+class UserError(Exception):
+    """An expected failure: printed as one line, exit code 2."""
+
+
+def _dispatch(args, parser) -> int:
+    from loglio2_ros.core.config import ConfigError
+
+    expected = [ConfigError]
+    try:
+        from loglio2_ros.io.bags import BagError
+        from loglio2_ros.io.trajectory import TrajectoryError
+        expected += [BagError, TrajectoryError]
+    except ImportError:  # pragma: no cover - only while io is being written
+        pass
+    try:
+        if args.command == "demo":
+            from loglio2_ros.replay import run_demo
+            return run_demo(args)
+        if args.command == "sim":
+            from loglio2_ros.sim import run_cli
+            return run_cli(args)
+        if args.command == "replay":
+            if args.offline:
+                from loglio2_ros.replay import run_offline
+                return run_offline(args)
+            from loglio2_ros.ros.replay import run_node_replay
+            return run_node_replay(args)
+        if args.command == "eval":
+            from loglio2_ros.io.trajectory import run_cli
+            return run_cli(args)
+        if args.command == "bench":
+            if args.bench is None:
+                parser.parse_args(["bench", "--help"])
+                return 2
+            import importlib
+            mod = importlib.import_module(f"loglio2_ros.bench.{args.bench}")
+            return mod.run_cli(args)
+    except tuple(expected) as e:
+        raise UserError(str(e)) from None
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

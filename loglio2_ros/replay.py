@@ -1,0 +1,248 @@
+"""Offline runner (`loglio2 replay BAG --offline`), the run summary shared with the node replay, plots, demo.
+
+No ROS needed: the bag is read with rosbags, decoded to arrays and fed to the same `Pipeline` the node uses.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import resource
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from loglio2_ros.core.config import Config, ConfigError
+from loglio2_ros.core.odometry import STAGES, Pipeline, ScanResult
+
+log = logging.getLogger("loglio2_ros.replay")
+
+
+def parse_overrides(items: Sequence[str]) -> Dict[str, object]:
+    """`KEY=VALUE` strings -> dict, values parsed as YAML scalars/lists (1.0, true, [1, 2])."""
+    import yaml
+
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got '{item}'")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def config_from_args(args) -> Config:
+    overrides = parse_overrides(getattr(args, "set", []))
+    if getattr(args, "mode", None):
+        overrides["odometry.mode"] = args.mode
+    if getattr(args, "lidar_topic", None):
+        overrides["common.lid_topic"] = args.lidar_topic
+    if getattr(args, "imu_topic", None):
+        overrides["common.imu_topic"] = args.imu_topic
+    if getattr(args, "no_undistort", False):
+        overrides["odometry.undistort"] = False
+    if getattr(args, "params", None):
+        return Config.from_yaml(args.params, overrides=overrides)
+    return Config.from_flat(overrides, source="command line")
+
+
+def _stats(values: List[float]) -> Dict[str, Optional[float]]:
+    if not values:
+        return {"mean": None, "p95": None}
+    a = np.asarray(values)
+    return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95))}
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def build_summary(pipeline: Pipeline, results: List[ScanResult], wall_s: float, duration_s: float,
+                  gt_path: Optional[str] = None, est_path: Optional[str] = None, extra: Optional[dict] = None) -> dict:
+    """The summary JSON of a run (offline replay, node replay and benchmarks write the same fields)."""
+    timing = {stage: _stats(pipeline.timings.get(stage, [])) for stage in STAGES}
+    summary = {
+        "scans": int(pipeline.scans_received),
+        "scans_processed": int(pipeline.scans_processed),
+        "duration_s": float(duration_s),
+        "wall_s": float(wall_s),
+        "realtime_factor": float(duration_s / wall_s) if wall_s > 0 else None,
+        "timing_ms": timing,
+        "counters": {k: int(v) for k, v in sorted(pipeline.counters.items())},
+        "map": pipeline.voxel_map.stats(),
+        "mode": pipeline.mode,
+        "degenerate_scans": int(pipeline.counters.get("degenerate_scans", 0)),
+        "peak_rss_mb": peak_rss_mb(),
+        "ate_rmse_m": None,
+    }
+    if gt_path and results:
+        from loglio2_ros.io.trajectory import Trajectory, evaluate, read_tum
+
+        est = Trajectory(np.array([r.stamp for r in results]), np.array([r.p for r in results]),
+                         np.array([r.quat for r in results]))
+        metrics = evaluate(read_tum(gt_path), est)
+        summary.update({"ate_rmse_m": metrics["ate_rmse_m"], "ate_max_m": metrics["ate_max_m"],
+                        "rel_drift_pct": metrics.get("rel_drift_pct"), "coverage": metrics.get("coverage")})
+    if extra:
+        summary.update(extra)
+    return summary
+
+
+def write_tum_results(path: str, results: List[ScanResult]) -> None:
+    from loglio2_ros.io.trajectory import write_tum
+
+    write_tum(path, np.array([r.stamp for r in results]), np.array([r.p for r in results]).reshape(-1, 3),
+              np.array([r.quat for r in results]).reshape(-1, 4))
+
+
+def plot_run(path: str, results: List[ScanResult], gt_path: Optional[str] = None, title: str = "",
+             timings: Optional[Dict[str, List[float]]] = None) -> None:
+    """Top view of the estimate (and ground truth, aligned) plus the per-scan timing."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    est = np.array([r.p for r in results]).reshape(-1, 3)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.3, 1]})
+    ax = axes[0]
+    if gt_path:
+        from loglio2_ros.io.trajectory import Trajectory, align_umeyama, read_tum
+
+        gt = read_tum(gt_path)
+        t_est = np.array([r.stamp for r in results])
+        gt_at = np.stack([np.interp(t_est, gt.t, gt.xyz[:, k]) for k in range(3)], axis=1)
+        R, t = align_umeyama(gt_at, est)
+        gt_local = (gt.xyz - t) @ R  # ground truth brought into the estimate's frame
+        ax.plot(gt_local[:, 0], gt_local[:, 1], "k--", lw=1.5, label="ground truth")
+    ax.plot(est[:, 0], est[:, 1], "C0-", lw=1.5, label="loglio2_ros")
+    if len(est):
+        ax.plot(est[0, 0], est[0, 1], "go", label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or "trajectory (top view)")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    src = timings or {s: [r.timings_ms.get(s, np.nan) for r in results] for s in STAGES}
+    for stage in ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total"):
+        vals = src.get(stage, [])
+        if len(vals):
+            ax.plot(vals, lw=1.0 if stage != "total" else 1.8, label=stage)
+    ax.set_xlabel("scan")
+    ax.set_ylabel("ms")
+    ax.set_title("per-scan time")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
+    """Feed a bag to a fresh pipeline; returns (pipeline, results, wall_s, duration_s, skipped)."""
+    from loglio2_ros.io.bags import open_bag
+
+    pipeline = Pipeline(cfg)
+    results: List[ScanResult] = []
+    with open_bag(bag) as reader:
+        duration = reader.duration_s
+        records = reader.records(cfg.common.lid_topic, cfg.common.imu_topic,
+                                 time_offset=cfg.common.lidar_time_offset, lidar_type=cfg.preprocess.lidar_type)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(duration, 1), unit="s", desc="replay", leave=False,
+                       bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+        t0 = time.perf_counter()
+        start = reader.start_s
+        for kind, rec in records:
+            if kind == "imu":
+                pipeline.add_imu(*rec)
+            else:
+                results.extend(pipeline.add_scan(rec))
+                if bar is not None:
+                    bar.n = round(min(max(rec.stamp - start, 0.0), duration), 1)
+                    bar.refresh()
+        results.extend(pipeline.flush())
+        wall = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        skipped = getattr(reader, "skipped", 0)
+    if skipped:
+        pipeline.counters["bag_messages_skipped"] += int(skipped)
+    return pipeline, results, wall, duration
+
+
+def run_offline(args) -> int:
+    cfg = config_from_args(args)
+    if not Path(args.bag).exists():
+        from loglio2_ros.io.bags import BagError
+
+        raise BagError(f"no such bag: {args.bag}")
+    pipeline, results, wall, duration = run_pipeline_on_bag(args.bag, cfg, progress=not args.no_progress)
+    return finish_run(args, pipeline, results, wall, duration)
+
+
+def finish_run(args, pipeline: Pipeline, results: List[ScanResult], wall: float, duration: float,
+               extra: Optional[dict] = None) -> int:
+    """Write TUM / JSON / plot and print the summary (shared by the offline and the node replay)."""
+    summary = build_summary(pipeline, results, wall, duration, gt_path=getattr(args, "gt", None), extra=extra)
+    if getattr(args, "out_tum", None):
+        write_tum_results(args.out_tum, results)
+    if getattr(args, "json", None):
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    if getattr(args, "plot", None):
+        plot_run(args.plot, results, getattr(args, "gt", None), title=f"{Path(args.bag).name} ({pipeline.mode})")
+    print_summary(summary)
+    if not results:
+        log.error("no scan was processed: check the topics (common.lid_topic / common.imu_topic) and the IMU stream")
+        return 1
+    return 0
+
+
+def print_summary(summary: dict) -> None:
+    t = summary["timing_ms"]
+
+    def fmt(stage):
+        s = t.get(stage) or {}
+        return "n/a" if s.get("mean") is None else f"{s['mean']:.1f} ms (p95 {s['p95']:.1f})"
+
+    lines = [f"scans: {summary['scans_processed']}/{summary['scans']} processed, mode {summary['mode']}, "
+             f"wall {summary['wall_s']:.1f} s for {summary['duration_s']:.1f} s of data"]
+    lines += [f"  {stage:<11} {fmt(stage)}" for stage in STAGES]
+    if summary.get("ate_rmse_m") is not None:
+        lines.append(f"ATE RMSE {summary['ate_rmse_m']:.3f} m (max {summary['ate_max_m']:.3f} m)")
+    nz = {k: v for k, v in summary["counters"].items() if v}
+    if nz:
+        lines.append("counters: " + ", ".join(f"{k}={v}" for k, v in nz.items()))
+    print("\n".join(lines))
+
+
+def run_demo(args) -> int:
+    """Simulate a short street recording, run the odometry on it, print ATE and timing, plot."""
+    from loglio2_ros.sim import generate, write_recording
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=args.lidar, imu_in_g=args.imu_in_g)
+    paths = write_recording(rec, out, storage="mcap")
+    print(f"simulated {args.scene} ({args.lidar}, {args.duration:.0f} s, seed {args.seed}) in "
+          f"{time.perf_counter() - t0:.1f} s -> {paths['bag']}")
+    cfg = Config.from_yaml(paths["params"], overrides={"odometry.mode": args.mode})
+    pipeline, results, wall, duration = run_pipeline_on_bag(str(paths["bag"]), cfg, progress=True)
+
+    class _A:  # the replay outputs, under the demo directory
+        pass
+
+    a = _A()
+    a.gt, a.bag = str(paths["groundtruth"]), str(paths["bag"])
+    a.out_tum, a.json, a.plot = str(out / "estimate.tum"), str(out / "summary.json"), str(out / "trajectory.png")
+    rc = finish_run(a, pipeline, results, wall, duration)
+    print(f"wrote {a.out_tum}, {a.json}, {a.plot}")
+    return rc
