@@ -1,0 +1,108 @@
+"""The typed configuration: defaults, ROS 2 params YAML, validation messages."""
+import textwrap
+
+import numpy as np
+import pytest
+
+from loglio2_ros.core.config import Config, ConfigError, load_params_yaml, param_specs
+
+ISSUE_KEYS = """common.lid_topic common.imu_topic preprocess.lidar_type preprocess.scan_line preprocess.blind
+preprocess.point_filter_num mapping.down_sample_size mapping.max_iteration mapping.voxel_size mapping.max_layer
+mapping.layer_point_size mapping.plannar_threshold mapping.max_points_size mapping.extrinsic_T mapping.extrinsic_R
+noise_model.ranging_cov noise_model.angle_cov noise_model.acc_cov noise_model.gyr_cov noise_model.b_acc_cov
+noise_model.b_gyr_cov cov_scale.roughness_cov_scale cov_scale.incident_cov_scale cov_scale.incident_cov_max
+cov_incremental.lambda_cov_threshold cov_incremental.normal_cov_threshold cov_incremental.normal_cov_incre_min
+cov_incremental.normal_cov_update_interval""".split()
+
+
+def write(tmp_path, text):
+    p = tmp_path / "params.yaml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def test_every_reference_key_is_accepted():
+    names = {s.name for s in param_specs()}
+    assert set(ISSUE_KEYS) <= names
+
+
+def test_defaults_are_the_m2dgr_reference():
+    c = Config()
+    assert c.mapping.voxel_size == 1.6 and c.mapping.max_layer == 3 and c.mapping.max_points_size == 1000
+    assert c.cov_incremental.normal_cov_incre_min == 200 and c.cov_incremental.normal_cov_update_interval == 100
+    assert c.noise_model.ranging_cov == 0.04
+    assert c.sigma_omega_rad == pytest.approx(np.deg2rad(0.1))
+    R, t = c.extrinsic
+    assert np.allclose(R, np.eye(3)) and np.allclose(t, [0.27255, -0.00053, 0.17954])
+
+
+def test_shipped_yaml_loads_to_the_defaults():
+    from pathlib import Path
+
+    cfg = Config.from_yaml(Path(__file__).parents[1] / "config" / "velodyne32.yaml")
+    assert cfg.flat() == Config().flat()
+
+
+def test_ros2_params_yaml_with_int_for_float_and_lidar_type_integer(tmp_path):
+    p = write(tmp_path, """
+        /**:
+          ros__parameters:
+            use_sim_time: true
+            common: {lid_topic: /points}
+            preprocess: {lidar_type: 3, blind: 1}
+            mapping:
+              voxel_size: 2
+              extrinsic_R: [0, -1, 0, 1, 0, 0, 0, 0, 1]
+        """)
+    cfg = Config.from_yaml(p)
+    assert cfg.common.lid_topic == "/points"
+    assert cfg.preprocess.lidar_type == "ouster"
+    assert cfg.preprocess.blind == 1.0 and isinstance(cfg.preprocess.blind, float)
+    assert cfg.mapping.voxel_size == 2.0
+    R, _ = cfg.extrinsic
+    assert np.allclose(R @ [1, 0, 0], [0, 1, 0])
+
+
+def test_node_specific_section(tmp_path):
+    p = write(tmp_path, """
+        loglio2_odom:
+          ros__parameters:
+            mapping: {voxel_size: 0.8}
+        other_node:
+          ros__parameters:
+            mapping: {voxel_size: 9.0}
+        """)
+    assert load_params_yaml(p, node_name="loglio2_odom") == {"mapping.voxel_size": 0.8}
+
+
+@pytest.mark.parametrize("key,value,fragment", [
+    ("mapping.voxel_size", -1.0, "mapping.voxel_size = -1.0 must be > 0"),
+    ("mapping.max_layer", 9, "mapping.max_layer = 9 must be in [0, 6]"),
+    ("preprocess.lidar_type", "lidarx", "preprocess.lidar_type = 'lidarx' is unknown"),
+    ("preprocess.lidar_type", 7, "preprocess.lidar_type = 7 is unknown"),
+    ("mapping.extrinsic_T", [0.0, 1.0], "mapping.extrinsic_T = [0.0, 1.0] must have 3 values"),
+    ("mapping.extrinsic_R", [1.0] * 9, "must be a rotation matrix"),
+    ("mapping.max_iteration", 2.5, "mapping.max_iteration: expected an integer"),
+    ("normal.check_normal", "yes", "normal.check_normal: expected a boolean"),
+    ("mapping.voxel_sise", 1.0, "did you mean 'mapping.voxel_size'"),
+])
+def test_invalid_parameters_are_refused_with_the_key_named(key, value, fragment):
+    with pytest.raises(ConfigError) as e:
+        Config.from_flat({key: value})
+    assert fragment in str(e.value)
+
+
+def test_yaml_round_trip(tmp_path):
+    cfg = Config().replace(**{"mapping.voxel_size": 0.8, "odometry.mode": "pvlio"})
+    p = tmp_path / "out.yaml"
+    p.write_text(cfg.to_yaml())
+    assert Config.from_yaml(p).flat() == cfg.flat()
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        Config.from_yaml(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        Config.from_yaml(bad)
