@@ -1,0 +1,497 @@
+"""Ring FALS point normals on the ring x azimuth range image (paper §VI-A, "Pre-processing").
+
+FALS of Badino et al. (2011), "Fast and accurate computation of surface normals from range
+images", as used by LOG-LIO/LOG-LIO2 (anchors §2.2(i)). Every pixel holds one point p = rho v
+(v its unit bearing, rho its range). A plane n^T p = delta through the pixels of a W x W window
+gives, with n~ = n / delta,
+
+    n~^T v_i = 1 / rho_i                 for every valid pixel i of the window,
+
+whose least-squares solution is n~ = M^-1 b with M = sum v v^T, b = sum v / rho. The normal is
+n~ / |n~|, flipped to face the sensor, median filtered per channel and renormalised.
+
+Differences from the reference, on purpose:
+- M is built from this scan's own unit vectors (no lookup tables): it is the exact least-squares
+  matrix over the valid pixels of the window. The reference's "approximate" M also sums the
+  mean bearing of *empty* neighbours, which is the constraint n~^T v = 0 (a point at infinite
+  range) and bends normals next to holes. `include_empty=True` reproduces that behaviour
+  (empty pixels use the mean elevation of their row and the centre azimuth of their column).
+- Windows wrap around horizontally at 360 deg; rows are clipped at the top/bottom image edge
+  (no reflected duplicate rows).
+- Pixels whose window holds too few valid pixels (fewer than `min_valid`, or all on one row or
+  one column, or a singular M) get NaN normals, as do points that are not finite or whose ring
+  is outside [0, n_rings).
+"""
+import logging
+import math
+
+import numpy as np
+from numba import njit
+
+logger = logging.getLogger(__name__)
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _build_image(points, ring, n_rings, n_cols, rng, vec, pix):
+    """Range image: rng (R, C) range (0 = empty), vec (R, C, 3) unit bearing, pix (N,) pixel or -1.
+
+    Column from atan2(y, -x) in [0, 360) degrees, rounded to the nearest of n_cols bins (anchors §2.2).
+    A later point overwrites an earlier one in the same pixel.
+    """
+    n = points.shape[0]
+    step = _TWO_PI / n_cols
+    n_bad = 0
+    for i in range(n):
+        x = points[i, 0]
+        y = points[i, 1]
+        z = points[i, 2]
+        r = ring[i]
+        rho = math.sqrt(x * x + y * y + z * z)
+        if not (np.isfinite(rho) and rho > 1e-9) or r < 0 or r >= n_rings:
+            pix[i] = -1
+            n_bad += 1
+            continue
+        az = math.atan2(y, -x)
+        if az < 0.0:
+            az += _TWO_PI
+        c = int(math.floor(az / step + 0.5)) % n_cols
+        rng[r, c] = rho
+        vec[r, c, 0] = x / rho
+        vec[r, c, 1] = y / rho
+        vec[r, c, 2] = z / rho
+        pix[i] = r * n_cols + c
+    return n_bad
+
+
+@njit(cache=True, nogil=True)
+def _row_elevation_sin(rng, vec):
+    """Mean sin(elevation) of every row from its valid pixels; rows without any are interpolated."""
+    R = rng.shape[0]
+    C = rng.shape[1]
+    s = np.zeros(R)
+    has = np.zeros(R, dtype=np.bool_)
+    for r in range(R):
+        acc = 0.0
+        cnt = 0
+        for c in range(C):
+            if rng[r, c] > 0.0:
+                acc += vec[r, c, 2]
+                cnt += 1
+        if cnt > 0:
+            s[r] = acc / cnt
+            has[r] = True
+    idx = np.nonzero(has)[0]
+    if idx.shape[0] == 0:
+        return s
+    if idx.shape[0] == 1:
+        for r in range(R):
+            s[r] = s[idx[0]]
+        return s
+    for r in range(R):
+        if has[r]:
+            continue
+        # nearest rows with data on both sides (or the two nearest on one side): linear inter/extrapolation
+        j = np.searchsorted(idx, r)
+        if j == 0:
+            a, b = idx[0], idx[1]
+        elif j >= idx.shape[0]:
+            a, b = idx[idx.shape[0] - 2], idx[idx.shape[0] - 1]
+        else:
+            a, b = idx[j - 1], idx[j]
+        v = s[a] + (s[b] - s[a]) * (r - a) / (b - a)
+        s[r] = min(1.0, max(-1.0, v))
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _fals_normals(rng, vec, half, min_valid, include_empty, out):
+    """Per valid pixel n = M^-1 b over the (2 half + 1)^2 window, normalised, facing the sensor.
+
+    out (R, C, 3) is written for every pixel (NaN where no normal). Returns the number of valid
+    pixels left without a normal.
+    """
+    R = rng.shape[0]
+    C = rng.shape[1]
+    if include_empty:
+        sin_el = _row_elevation_sin(rng, vec)
+    else:
+        sin_el = np.zeros(R)
+    step = _TWO_PI / C
+    n_fail = 0
+    for r in range(R):
+        for c in range(C):
+            out[r, c, 0] = np.nan
+            out[r, c, 1] = np.nan
+            out[r, c, 2] = np.nan
+            if rng[r, c] <= 0.0:
+                continue
+            m00 = 0.0
+            m01 = 0.0
+            m02 = 0.0
+            m11 = 0.0
+            m12 = 0.0
+            m22 = 0.0
+            b0 = 0.0
+            b1 = 0.0
+            b2 = 0.0
+            cnt = 0
+            row_min = R
+            row_max = -1
+            col_min = 2 * half + 1
+            col_max = -1
+            for dr in range(-half, half + 1):
+                rr = r + dr
+                if rr < 0 or rr >= R:
+                    continue
+                for dc in range(-half, half + 1):
+                    cc = (c + dc) % C  # horizontal wrap-around at 360 deg
+                    rho = rng[rr, cc]
+                    if rho > 0.0:
+                        v0 = vec[rr, cc, 0]
+                        v1 = vec[rr, cc, 1]
+                        v2 = vec[rr, cc, 2]
+                        inv = 1.0 / rho
+                        b0 += v0 * inv
+                        b1 += v1 * inv
+                        b2 += v2 * inv
+                        cnt += 1
+                        if rr < row_min:
+                            row_min = rr
+                        if rr > row_max:
+                            row_max = rr
+                        k = dc + half
+                        if k < col_min:
+                            col_min = k
+                        if k > col_max:
+                            col_max = k
+                    elif include_empty:
+                        # reference "approximate" M: mean bearing of the empty pixel, b contribution 0
+                        se = sin_el[rr]
+                        ce = math.sqrt(max(0.0, 1.0 - se * se))
+                        th = cc * step
+                        v0 = -ce * math.cos(th)
+                        v1 = ce * math.sin(th)
+                        v2 = se
+                    else:
+                        continue
+                    m00 += v0 * v0
+                    m01 += v0 * v1
+                    m02 += v0 * v2
+                    m11 += v1 * v1
+                    m12 += v1 * v2
+                    m22 += v2 * v2
+            if cnt < min_valid or row_max <= row_min or col_max <= col_min:
+                n_fail += 1
+                continue
+            # n~ = M^-1 b = adj(M) b / det(M); the scale is dropped by the normalisation
+            a00 = m11 * m22 - m12 * m12
+            a01 = m02 * m12 - m01 * m22
+            a02 = m01 * m12 - m02 * m11
+            a11 = m00 * m22 - m02 * m02
+            a12 = m01 * m02 - m00 * m12
+            a22 = m00 * m11 - m01 * m01
+            det = m00 * a00 + m01 * a01 + m02 * a02
+            tr = m00 + m11 + m22
+            if not (det > 1e-22 * tr * tr * tr):
+                n_fail += 1
+                continue
+            n0 = a00 * b0 + a01 * b1 + a02 * b2
+            n1 = a01 * b0 + a11 * b1 + a12 * b2
+            n2 = a02 * b0 + a12 * b1 + a22 * b2
+            nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if not (nn > 0.0) or not np.isfinite(nn):
+                n_fail += 1
+                continue
+            n0 /= nn
+            n1 /= nn
+            n2 /= nn
+            # flip towards the sensor: n . p > 0 -> -n (p = rho v)
+            if n0 * vec[r, c, 0] + n1 * vec[r, c, 1] + n2 * vec[r, c, 2] > 0.0:
+                n0 = -n0
+                n1 = -n1
+                n2 = -n2
+            out[r, c, 0] = n0
+            out[r, c, 1] = n1
+            out[r, c, 2] = n2
+    return n_fail
+
+
+@njit(cache=True, nogil=True)
+def _select(a, n, k):
+    """k-th smallest of a[:n] (Wirth's selection, partially reorders a); a[k+1:n] >= a[k] after."""
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        x = a[k]
+        i = lo
+        j = hi
+        while True:
+            while a[i] < x:
+                i += 1
+            while x < a[j]:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+            if i > j:
+                break
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    return a[k]
+
+
+@njit(cache=True, nogil=True)
+def _median25(a):
+    """Median of a[0:25]: a 99-comparator median network (Paeth / Devillard "opt_med25"),
+    branchless min/max; verified exhaustively with the 0-1 principle when written."""
+    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12 = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12])
+    p13, p14, p15, p16, p17, p18, p19, p20, p21, p22, p23, p24 = (a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24])
+    p0, p1 = min(p0, p1), max(p0, p1)
+    p3, p4 = min(p3, p4), max(p3, p4)
+    p2, p4 = min(p2, p4), max(p2, p4)
+    p2, p3 = min(p2, p3), max(p2, p3)
+    p6, p7 = min(p6, p7), max(p6, p7)
+    p5, p7 = min(p5, p7), max(p5, p7)
+    p5, p6 = min(p5, p6), max(p5, p6)
+    p9, p10 = min(p9, p10), max(p9, p10)
+    p8, p10 = min(p8, p10), max(p8, p10)
+    p8, p9 = min(p8, p9), max(p8, p9)
+    p12, p13 = min(p12, p13), max(p12, p13)
+    p11, p13 = min(p11, p13), max(p11, p13)
+    p11, p12 = min(p11, p12), max(p11, p12)
+    p15, p16 = min(p15, p16), max(p15, p16)
+    p14, p16 = min(p14, p16), max(p14, p16)
+    p14, p15 = min(p14, p15), max(p14, p15)
+    p18, p19 = min(p18, p19), max(p18, p19)
+    p17, p19 = min(p17, p19), max(p17, p19)
+    p17, p18 = min(p17, p18), max(p17, p18)
+    p21, p22 = min(p21, p22), max(p21, p22)
+    p20, p22 = min(p20, p22), max(p20, p22)
+    p20, p21 = min(p20, p21), max(p20, p21)
+    p23, p24 = min(p23, p24), max(p23, p24)
+    p2, p5 = min(p2, p5), max(p2, p5)
+    p3, p6 = min(p3, p6), max(p3, p6)
+    p0, p6 = min(p0, p6), max(p0, p6)
+    p0, p3 = min(p0, p3), max(p0, p3)
+    p4, p7 = min(p4, p7), max(p4, p7)
+    p1, p7 = min(p1, p7), max(p1, p7)
+    p1, p4 = min(p1, p4), max(p1, p4)
+    p11, p14 = min(p11, p14), max(p11, p14)
+    p8, p14 = min(p8, p14), max(p8, p14)
+    p8, p11 = min(p8, p11), max(p8, p11)
+    p12, p15 = min(p12, p15), max(p12, p15)
+    p9, p15 = min(p9, p15), max(p9, p15)
+    p9, p12 = min(p9, p12), max(p9, p12)
+    p13, p16 = min(p13, p16), max(p13, p16)
+    p10, p16 = min(p10, p16), max(p10, p16)
+    p10, p13 = min(p10, p13), max(p10, p13)
+    p20, p23 = min(p20, p23), max(p20, p23)
+    p17, p23 = min(p17, p23), max(p17, p23)
+    p17, p20 = min(p17, p20), max(p17, p20)
+    p21, p24 = min(p21, p24), max(p21, p24)
+    p18, p24 = min(p18, p24), max(p18, p24)
+    p18, p21 = min(p18, p21), max(p18, p21)
+    p19, p22 = min(p19, p22), max(p19, p22)
+    p8, p17 = min(p8, p17), max(p8, p17)
+    p9, p18 = min(p9, p18), max(p9, p18)
+    p0, p18 = min(p0, p18), max(p0, p18)
+    p0, p9 = min(p0, p9), max(p0, p9)
+    p10, p19 = min(p10, p19), max(p10, p19)
+    p1, p19 = min(p1, p19), max(p1, p19)
+    p1, p10 = min(p1, p10), max(p1, p10)
+    p11, p20 = min(p11, p20), max(p11, p20)
+    p2, p20 = min(p2, p20), max(p2, p20)
+    p2, p11 = min(p2, p11), max(p2, p11)
+    p12, p21 = min(p12, p21), max(p12, p21)
+    p3, p21 = min(p3, p21), max(p3, p21)
+    p3, p12 = min(p3, p12), max(p3, p12)
+    p13, p22 = min(p13, p22), max(p13, p22)
+    p4, p22 = min(p4, p22), max(p4, p22)
+    p4, p13 = min(p4, p13), max(p4, p13)
+    p14, p23 = min(p14, p23), max(p14, p23)
+    p5, p23 = min(p5, p23), max(p5, p23)
+    p5, p14 = min(p5, p14), max(p5, p14)
+    p15, p24 = min(p15, p24), max(p15, p24)
+    p6, p24 = min(p6, p24), max(p6, p24)
+    p6, p15 = min(p6, p15), max(p6, p15)
+    p7, p16 = min(p7, p16), max(p7, p16)
+    p7, p19 = min(p7, p19), max(p7, p19)
+    p13, p21 = min(p13, p21), max(p13, p21)
+    p15, p23 = min(p15, p23), max(p15, p23)
+    p7, p13 = min(p7, p13), max(p7, p13)
+    p7, p15 = min(p7, p15), max(p7, p15)
+    p1, p9 = min(p1, p9), max(p1, p9)
+    p3, p11 = min(p3, p11), max(p3, p11)
+    p5, p17 = min(p5, p17), max(p5, p17)
+    p11, p17 = min(p11, p17), max(p11, p17)
+    p9, p17 = min(p9, p17), max(p9, p17)
+    p4, p10 = min(p4, p10), max(p4, p10)
+    p6, p12 = min(p6, p12), max(p6, p12)
+    p7, p14 = min(p7, p14), max(p7, p14)
+    p4, p6 = min(p4, p6), max(p4, p6)
+    p4, p7 = min(p4, p7), max(p4, p7)
+    p12, p14 = min(p12, p14), max(p12, p14)
+    p10, p14 = min(p10, p14), max(p10, p14)
+    p6, p7 = min(p6, p7), max(p6, p7)
+    p10, p12 = min(p10, p12), max(p10, p12)
+    p6, p10 = min(p6, p10), max(p6, p10)
+    p6, p17 = min(p6, p17), max(p6, p17)
+    p12, p17 = min(p12, p17), max(p12, p17)
+    p7, p17 = min(p7, p17), max(p7, p17)
+    p7, p10 = min(p7, p10), max(p7, p10)
+    p12, p18 = min(p12, p18), max(p12, p18)
+    p7, p12 = min(p7, p12), max(p7, p12)
+    p10, p18 = min(p10, p18), max(p10, p18)
+    p12, p20 = min(p12, p20), max(p12, p20)
+    p10, p20 = min(p10, p20), max(p10, p20)
+    p10, p12 = min(p10, p12), max(p10, p12)
+    return p12
+
+
+@njit(cache=True, nogil=True)
+def _median_filter(nrm, half, out):
+    """Per-channel median over the valid normals of the (2 half + 1)^2 window, then renormalise.
+
+    Only pixels that have a normal get one; horizontal wrap-around, rows clipped. With an even
+    number of valid normals the centre pixel is counted twice (odd count, a centre-weighted
+    median). The 5 x 5 case pads to 25 values with equal numbers of -2 / +2 (outside [-1, 1], so
+    the median is unchanged) and uses the median network; other sizes use selection.
+    """
+    R = nrm.shape[0]
+    C = nrm.shape[1]
+    w = 2 * half + 1
+    buf0 = np.empty(w * w)
+    buf1 = np.empty(w * w)
+    buf2 = np.empty(w * w)
+    for r in range(R):
+        for c in range(C):
+            if not np.isfinite(nrm[r, c, 0]):
+                out[r, c, 0] = np.nan
+                out[r, c, 1] = np.nan
+                out[r, c, 2] = np.nan
+                continue
+            cnt = 0
+            for dr in range(-half, half + 1):
+                rr = r + dr
+                if rr < 0 or rr >= R:
+                    continue
+                for dc in range(-half, half + 1):
+                    cc = c + dc
+                    if cc < 0:
+                        cc += C
+                    elif cc >= C:
+                        cc -= C
+                    x = nrm[rr, cc, 0]
+                    if np.isfinite(x):
+                        buf0[cnt] = x
+                        buf1[cnt] = nrm[rr, cc, 1]
+                        buf2[cnt] = nrm[rr, cc, 2]
+                        cnt += 1
+            if cnt % 2 == 0:
+                buf0[cnt] = nrm[r, c, 0]
+                buf1[cnt] = nrm[r, c, 1]
+                buf2[cnt] = nrm[r, c, 2]
+                cnt += 1
+            if half == 2:
+                pad = 25 - cnt  # even
+                for q in range(pad // 2):
+                    buf0[cnt + q] = -2.0
+                    buf1[cnt + q] = -2.0
+                    buf2[cnt + q] = -2.0
+                    buf0[cnt + pad // 2 + q] = 2.0
+                    buf1[cnt + pad // 2 + q] = 2.0
+                    buf2[cnt + pad // 2 + q] = 2.0
+                m0 = _median25(buf0)
+                m1 = _median25(buf1)
+                m2 = _median25(buf2)
+            else:
+                k = (cnt - 1) // 2
+                m0 = _select(buf0, cnt, k)
+                m1 = _select(buf1, cnt, k)
+                m2 = _select(buf2, cnt, k)
+            s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+            if s < 1e-6:
+                out[r, c, 0] = np.nan
+                out[r, c, 1] = np.nan
+                out[r, c, 2] = np.nan
+            else:
+                out[r, c, 0] = m0 / s
+                out[r, c, 1] = m1 / s
+                out[r, c, 2] = m2 / s
+
+
+@njit(cache=True, nogil=True)
+def _gather(img, pix, out):
+    C = img.shape[1]
+    for i in range(pix.shape[0]):
+        p = pix[i]
+        if p < 0:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+        else:
+            r = p // C
+            c = p - r * C
+            out[i, 0] = img[r, c, 0]
+            out[i, 1] = img[r, c, 1]
+            out[i, 2] = img[r, c, 2]
+
+
+def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_valid=None,
+                     include_empty=False, return_info=False):
+    """Ring FALS unit normals of the points of one scan, in the LiDAR frame, facing the sensor.
+
+    points: (N, 3) LiDAR-frame points (non-finite rows allowed: NaN normal).
+    ring:   (N,) int laser row, 0 = lowest beam; rows outside [0, n_rings) get NaN normals.
+    n_rings, n_cols: range image size (preprocess.scan_line, preprocess.Horizon_SCAN).
+    window: odd FALS window W (W x W pixels); median: odd median window (0 or 1 = no median).
+    min_valid: valid pixels needed in the window (default ceil(W^2 / 2), 5 for W = 3).
+    include_empty: reproduce the reference's approximate M (empty neighbours add their mean bearing).
+    return_info: also return a dict with counts (bad_points, no_normal_pixels, pixels).
+
+    Returns (N, 3) float64; rows are NaN where no normal could be estimated.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {pts.shape}")
+    rg = np.ascontiguousarray(ring).astype(np.int64, copy=False)
+    if rg.shape != (pts.shape[0],):
+        raise ValueError(f"ring must be ({pts.shape[0]},), got {rg.shape}")
+    n_rings = int(n_rings)
+    n_cols = int(n_cols)
+    if n_rings < 1 or n_cols < 3:
+        raise ValueError(f"range image must be at least 1 x 3, got {n_rings} x {n_cols}")
+    window = int(window)
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be odd and >= 3, got {window}")
+    median = int(median)
+    if median < 0 or (median > 1 and median % 2 == 0):
+        raise ValueError(f"median must be 0, 1 or odd, got {median}")
+    if min_valid is None:
+        min_valid = (window * window + 1) // 2
+    min_valid = max(3, int(min_valid))
+
+    rng = np.zeros((n_rings, n_cols))
+    vec = np.zeros((n_rings, n_cols, 3))
+    pix = np.empty(pts.shape[0], dtype=np.int64)
+    n_bad = _build_image(pts, rg, n_rings, n_cols, rng, vec, pix)
+    nrm = np.empty((n_rings, n_cols, 3))
+    n_fail = _fals_normals(rng, vec, window // 2, min_valid, bool(include_empty), nrm)
+    if median > 1:
+        filt = np.empty_like(nrm)
+        _median_filter(nrm, median // 2, filt)
+        nrm = filt
+    out = np.empty((pts.shape[0], 3))
+    _gather(nrm, pix, out)
+    if return_info:
+        info = {"bad_points": int(n_bad), "no_normal_pixels": int(n_fail),
+                "pixels": int(np.count_nonzero(rng))}
+        return out, info
+    return out

@@ -1,0 +1,237 @@
+"""Ring FALS normals (paper §VI-A, anchors §2.2(i)) on range images of an ideal spinning LiDAR."""
+import numpy as np
+import pytest
+
+from loglio2_ros.core.ring_fals import _median_filter, estimate_normals
+
+N_RINGS, N_COLS = 32, 1800
+EL_DEG = np.linspace(-30.67, 10.67, N_RINGS)  # hdl32-like beam elevations, 0 = lowest
+STEP = 2 * np.pi / N_COLS
+
+
+def spin_scan(planes=(), cylinders=(), noise=0.0, seed=0, jitter=0.3, max_range=80.0, rotate_z=0.0):
+    """Ray-cast an ideal spinning LiDAR at the origin.
+
+    planes: (n, d) with n^T p = d; cylinders: (cx, cy, radius) vertical. Column c fires at azimuth
+    atan2(y, -x) = (c + u) * STEP, u ~ U(-jitter, jitter) (so the column binning is known).
+    Returns points, ring, col, surface id, true normal facing the sensor, bearings.
+    """
+    rng = np.random.default_rng(seed)
+    el = np.deg2rad(EL_DEG)
+    E, Cc = np.meshgrid(el, np.arange(N_COLS), indexing="ij")
+    A = (Cc + rng.uniform(-jitter, jitter, Cc.shape)) * STEP
+    V = np.stack([-np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    ring = np.repeat(np.arange(N_RINGS), N_COLS)
+    col = np.tile(np.arange(N_COLS), N_RINGS)
+    best = np.full(len(V), np.inf)
+    sid = np.full(len(V), -1)
+    nrm = np.full((len(V), 3), np.nan)
+    for k, (n, d) in enumerate(planes):
+        n = np.asarray(n, float)
+        nv = V @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(np.abs(nv) > 1e-12, d / nv, np.inf)
+        t[t <= 0] = np.inf
+        m = t < best
+        best[m], sid[m] = t[m], k
+        nrm[m] = -np.sign(d) * n
+    for k, (cx, cy, rad) in enumerate(cylinders, start=len(planes)):
+        # |t v_xy - c|^2 = r^2, nearest positive root
+        a = V[:, 0] ** 2 + V[:, 1] ** 2
+        b = -2 * (V[:, 0] * cx + V[:, 1] * cy)
+        c = cx * cx + cy * cy - rad * rad
+        disc = b * b - 4 * a * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = (-b - np.sqrt(disc)) / (2 * a)
+        t[~(disc > 0) | ~(t > 0)] = np.inf
+        m = t < best
+        best[m], sid[m] = t[m], k
+        p = V[m] * t[m, None]
+        r = np.c_[p[:, 0] - cx, p[:, 1] - cy, np.zeros(m.sum())]
+        nrm[m] = r / np.linalg.norm(r, axis=1, keepdims=True)
+    ok = best < max_range
+    rho = best[ok] + (rng.normal(0, noise, ok.sum()) if noise > 0 else 0.0)
+    pts = V[ok] * rho[:, None]
+    if rotate_z:
+        c, s = np.cos(rotate_z), np.sin(rotate_z)
+        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        pts = pts @ Rz.T
+    return dict(points=pts, ring=ring[ok], col=col[ok], sid=sid[ok], normal=nrm[ok], bearing=V[ok])
+
+
+def interior_mask(scan, radius=3):
+    """Points whose pixel neighbourhood (rows +-radius, cols +-radius, wrapped) is all one surface."""
+    img = np.full((N_RINGS, N_COLS), -1)
+    img[scan["ring"], scan["col"]] = scan["sid"]
+    good = np.ones_like(img, dtype=bool)
+    pad = np.full((N_RINGS + 2 * radius, N_COLS), -2)
+    pad[radius:radius + N_RINGS] = img
+    for dr in range(-radius, radius + 1):
+        for dc in range(-radius, radius + 1):
+            good &= np.roll(pad, -dc, axis=1)[radius + dr: radius + dr + N_RINGS] == img
+    return good[scan["ring"], scan["col"]] & (scan["sid"] >= 0)
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+GROUND = ((0.0, 0.0, 1.0), -1.8)
+WALL30 = ((np.cos(np.deg2rad(30)), np.sin(np.deg2rad(30)), 0.0), 8.0)
+
+
+def check_basic(N, pts):
+    ok = np.isfinite(N[:, 0])
+    assert np.all(np.isfinite(N[ok]))
+    np.testing.assert_allclose(np.linalg.norm(N[ok], axis=1), 1.0, atol=1e-9)
+    assert np.all(np.sum(N[ok] * pts[ok], axis=1) <= 0.0)  # facing the sensor
+    return ok
+
+
+def test_ground_wall_cylinder_match_true_normals():
+    s = spin_scan([GROUND, WALL30], cylinders=[(3.0, 6.0, 1.5)])
+    N = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS)
+    check_basic(N, s["points"])
+    inner = interior_mask(s)
+    for k, min_count in ((0, 20000), (1, 5000), (2, 1500)):
+        m = inner & (s["sid"] == k)
+        assert m.sum() > min_count
+        err = angle_deg(N[m], s["normal"][m])
+        assert np.all(np.isfinite(err))
+        # planes are exact; the cylinder (radius 1.5 m) is radial within its curvature over a 7x7 patch
+        assert err.max() < (2.0 if k == 2 else 1e-3), (k, err.max())
+    # the wall normal faces the sensor: -(cos 30, sin 30, 0)
+    m = inner & (s["sid"] == 1)
+    np.testing.assert_allclose(N[m].mean(0), -np.array(WALL30[0]), atol=1e-6)
+
+
+def test_noisy_scene_agrees_with_brute_force_pca():
+    """FALS (no median) vs PCA of the same 3x3 pixel neighbourhood: they fit the same points."""
+    s = spin_scan([GROUND, WALL30], cylinders=[(3.0, 6.0, 1.5)], noise=0.01, seed=2)
+    N1 = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS, median=1)
+    img = np.full((N_RINGS, N_COLS), -1)
+    img[s["ring"], s["col"]] = np.arange(len(s["ring"]))
+    sel = np.random.default_rng(0).choice(len(s["ring"]), 1500, replace=False)
+    diff, err_fals = [], []
+    for i in sel:
+        r, c = s["ring"][i], s["col"][i]
+        ids = [img[rr, (c + dc) % N_COLS] for rr in range(max(0, r - 1), min(N_RINGS, r + 2)) for dc in (-1, 0, 1)]
+        ids = [j for j in ids if j >= 0]
+        if len(ids) < 5 or not np.isfinite(N1[i, 0]):
+            continue
+        q = s["points"][ids] - s["points"][ids].mean(0)
+        n = np.linalg.eigh(q.T @ q)[1][:, 0]
+        diff.append(np.degrees(np.arccos(min(1.0, abs(n @ N1[i])))))
+        err_fals.append(np.degrees(np.arccos(min(1.0, abs(s["normal"][i] @ N1[i])))))
+    diff, err_fals = np.array(diff), np.array(err_fals)
+    assert len(diff) > 1400
+    # each method is ~2.4 deg off the truth at 1 cm noise; they agree with each other much better
+    assert np.median(err_fals) > 1.0
+    assert np.median(diff) < 1.0
+    assert np.median(diff) < 0.3 * np.median(err_fals)
+
+
+def test_median_filter_reduces_noise():
+    s = spin_scan([GROUND, WALL30], noise=0.01, seed=5)
+    inner = interior_mask(s)
+    N1 = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS, median=1)
+    N5 = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS, median=5)
+    check_basic(N5, s["points"])
+    e1 = np.median(angle_deg(N1[inner], s["normal"][inner]))
+    e5 = np.median(angle_deg(N5[inner], s["normal"][inner]))
+    assert e5 < 2.0
+    assert e5 < 0.5 * e1
+
+
+def test_median_filter_matches_numpy():
+    """5x5 and 3x3 per-channel median over valid pixels vs np.median (centre counted twice when even)."""
+    rng = np.random.default_rng(7)
+    R, C = 9, 40
+    img = rng.normal(size=(R, C, 3))
+    img /= np.linalg.norm(img, axis=2, keepdims=True)
+    img[rng.random((R, C)) < 0.3] = np.nan
+    for half in (1, 2):
+        out = np.empty_like(img)
+        _median_filter(img, half, out)
+        for r in range(R):
+            for c in range(C):
+                if not np.isfinite(img[r, c, 0]):
+                    assert np.all(np.isnan(out[r, c]))
+                    continue
+                vals = [img[rr, (c + dc) % C] for rr in range(max(0, r - half), min(R, r + half + 1))
+                        for dc in range(-half, half + 1)]
+                vals = np.array([v for v in vals if np.isfinite(v[0])])
+                if len(vals) % 2 == 0:
+                    vals = np.vstack([vals, img[r, c]])
+                m = np.median(vals, axis=0)
+                np.testing.assert_allclose(out[r, c], m / np.linalg.norm(m), atol=1e-12)
+
+
+def test_wraparound_at_azimuth_zero():
+    scene = [GROUND, WALL30, ((1.0, 0.0, 0.0), -5.0), ((0.0, 1.0, 0.0), 7.0)]
+    # a wall crossing azimuth 0 (the -x direction): correct at the first and last columns
+    s = spin_scan(scene)
+    N = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS)
+    edge = ((s["col"] < 3) | (s["col"] >= N_COLS - 3)) & (s["sid"] == 2) & interior_mask(s, radius=3)
+    edge &= (s["ring"] >= 3) & (s["ring"] < N_RINGS - 3)
+    assert edge.sum() > 50
+    assert angle_deg(N[edge], np.tile([1.0, 0.0, 0.0], (edge.sum(), 1))).max() < 1e-3
+    # noisy: the scene rotated by exactly 180 deg (900 columns) gives the rotated normals everywhere,
+    # which only holds if windows at columns 0 / 1799 see their neighbours across the seam
+    a = spin_scan(scene, noise=0.01, seed=4)
+    b = spin_scan(scene, noise=0.01, seed=4, rotate_z=np.pi)
+    Na = estimate_normals(a["points"], a["ring"], N_RINGS, N_COLS)
+    Nb = estimate_normals(b["points"], b["ring"], N_RINGS, N_COLS) * np.array([-1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(np.isnan(Na[:, 0]), np.isnan(Nb[:, 0]))
+    wrap = (a["col"] < 3) | (a["col"] >= N_COLS - 3)
+    assert np.isfinite(Na[wrap, 0]).sum() > 150
+    np.testing.assert_allclose(Na[wrap], Nb[wrap], atol=1e-6)
+    np.testing.assert_allclose(np.nan_to_num(Na), np.nan_to_num(Nb), atol=1e-6)
+
+
+def test_nan_bad_ring_and_isolated_points():
+    s = spin_scan([GROUND, WALL30], noise=0.005, seed=9)
+    ref = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS)
+    extra = np.array([[np.nan, 1.0, 2.0], [np.inf, 0.0, 0.0], [3.0, 1.0, 0.5], [3.0, 1.0, 0.5], [0.0, 0.0, 0.0]])
+    extra_ring = np.array([3, 4, -1, N_RINGS, 5])
+    pts = np.vstack([extra, s["points"]])
+    ring = np.r_[extra_ring, s["ring"]]
+    N, info = estimate_normals(pts, ring, N_RINGS, N_COLS, return_info=True)
+    assert np.all(np.isnan(N[:5]))
+    assert info["bad_points"] == 5
+    np.testing.assert_array_equal(N[5:], ref)
+    # an isolated point, and a single row (no second ring in the window), get no normal
+    lone = np.array([[5.0, 0.0, 0.0]])
+    assert np.all(np.isnan(estimate_normals(lone, np.array([10]), N_RINGS, N_COLS)))
+    row = s["ring"] == 10
+    Nrow = estimate_normals(s["points"][row], s["ring"][row], N_RINGS, N_COLS)
+    assert np.all(np.isnan(Nrow))
+
+
+def test_holes_exact_vs_reference_approximation():
+    """20 % random holes: the exact least squares stays exact; the reference's approximate M
+    (empty neighbours contribute their mean bearing with b = 0) bends the normals badly."""
+    s = spin_scan([GROUND, WALL30])
+    inner = interior_mask(s)
+    keep = np.random.default_rng(3).random(len(inner)) > 0.2
+    P, Rg, T, inner = s["points"][keep], s["ring"][keep], s["normal"][keep], inner[keep]
+    N = estimate_normals(P, Rg, N_RINGS, N_COLS)
+    m = inner & np.isfinite(N[:, 0])
+    assert m.sum() > 0.95 * inner.sum()
+    assert angle_deg(N[m], T[m]).max() < 1e-3
+    Na = estimate_normals(P, Rg, N_RINGS, N_COLS, include_empty=True)
+    assert np.median(angle_deg(Na[m], T[m])) > 5.0
+    # on an image without holes both forms are the same least squares
+    full = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS, include_empty=True)
+    ref = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS)
+    np.testing.assert_allclose(full[interior_mask(s)], ref[interior_mask(s)], atol=1e-9)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError):
+        estimate_normals(np.zeros((3, 2)), np.zeros(3, int), N_RINGS, N_COLS)
+    with pytest.raises(ValueError):
+        estimate_normals(np.zeros((3, 3)), np.zeros(4, int), N_RINGS, N_COLS)
+    with pytest.raises(ValueError):
+        estimate_normals(np.zeros((3, 3)), np.zeros(3, int), N_RINGS, N_COLS, window=4)
+    assert estimate_normals(np.zeros((0, 3)), np.zeros(0, int), N_RINGS, N_COLS).shape == (0, 3)
