@@ -1,0 +1,472 @@
+"""Plane statistics and plane uncertainty (paper §V, LUFA, and §VI-C update policy).
+
+Welford centre/covariance (eqs. (6)-(8)); the rigorous BALM / VoxelMap propagation of point covariances
+to the eigenvalues (eq. (11)) and to [normal; centre] (eq. (13)); LUFA, the O(1) per-point update of
+those covariances (eqs. (12), (14)-(20)), applied once per added point with signed dot products.
+
+State of one plane (held by the caller in arrays, so the voxel map can keep many in numba):
+    count k, center (3,), A (3, 3) normalised covariance, evals (3,) ascending, evecs (3, 3) columns
+    [u1 = normal, u2, u3], cov6 (6, 6) over [n; q], eigvar (3,) variances of the eigenvalues.
+The sign of u1 matters for cov6 (the n-q blocks change sign with it): flip both with `plane_flip_normal_nb`.
+"""
+import logging
+
+import numpy as np
+from numba import njit
+
+log = logging.getLogger(__name__)
+
+ROT_MAX = 0.1  # max sine of the eigenbasis rotation in one LUFA step: eqs. (10), (15), (17) assume theta_j ~ 0
+_GAP_REL = 1e-12  # eigen-gaps below this (relative to lambda_max) are clamped: near-infinite normal covariance
+
+
+# ---------------------------------------------------------------------------------------------------
+# small numba helpers
+# ---------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _inv_gap(l1, lm, l3):
+    """1 / (lambda_1 - lambda_m), clamped away from 0 (lambda_1 <= lambda_m)."""
+    g = l1 - lm
+    tiny = _GAP_REL * max(abs(l3), 1e-300)
+    if g > -tiny:
+        g = -tiny
+    return 1.0 / g
+
+
+@njit(cache=True, nogil=True)
+def plane_welford_nb(k, center, A, p):
+    """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8). Returns Delta = p - m^{k-1}."""
+    d = p - center
+    kf = float(k)
+    for a in range(3):
+        center[a] += d[a] / kf  # eq. (6)
+    s1 = (kf - 1.0) / kf
+    s2 = (kf - 1.0) / (kf * kf)
+    for a in range(3):
+        for b in range(3):
+            A[a, b] = s1 * A[a, b] + s2 * d[a] * d[b]  # eq. (8)
+    return d
+
+
+@njit(cache=True, nogil=True)
+def plane_eigen_nb(A, evals, evecs):
+    """Eigen-decomposition of A in place: evals ascending, evecs columns; each column's sign kept continuous
+    with the evecs passed in (u_j^k . u_j^{k-1} >= 0), unless those are all zero (first fit)."""
+    w, V = np.linalg.eigh(A)
+    prev_set = False
+    for a in range(3):
+        for b in range(3):
+            if evecs[a, b] != 0.0:
+                prev_set = True
+    for j in range(3):
+        s = 1.0
+        if prev_set:
+            dot = V[0, j] * evecs[0, j] + V[1, j] * evecs[1, j] + V[2, j] * evecs[2, j]
+            if dot < 0.0:
+                s = -1.0
+        evals[j] = w[j]
+        for a in range(3):
+            evecs[a, j] = s * V[a, j]
+
+
+@njit(cache=True, nogil=True)
+def plane_flip_normal_nb(evecs, cov6):
+    """Flip the normal u1 in place, and with it the n-q blocks of cov6 (Sigma_nn, Sigma_qq do not change)."""
+    for a in range(3):
+        evecs[a, 0] = -evecs[a, 0]
+    for a in range(3):
+        for b in range(3, 6):
+            cov6[a, b] = -cov6[a, b]
+            cov6[b, a] = -cov6[b, a]
+
+
+# ---------------------------------------------------------------------------------------------------
+# rigorous form, eqs. (11) and (13): O(n)
+# ---------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
+    """Accumulate eq. (11) and eq. (13) for the given decomposition into cov6, eigvar (overwritten)."""
+    n = points.shape[0]
+    nf = float(n)
+    U = evecs
+    l1, l2, l3 = evals[0], evals[1], evals[2]
+    ig2 = _inv_gap(l1, l2, l3) / nf
+    ig3 = _inv_gap(l1, l3, l3) / nf
+    # accumulators, in the eigenbasis for the normal (rows m = 2, 3) and world frame for q
+    M22 = 0.0
+    M23 = 0.0
+    M33 = 0.0
+    N2 = np.zeros(3)  # sum_i g_2^T Sigma_i  (world row)
+    N3 = np.zeros(3)
+    Sq = np.zeros((3, 3))
+    ev = np.zeros(3)
+    H = np.empty((3, 3))
+    G = np.empty((3, 3))
+    for i in range(n):
+        d0 = points[i, 0] - center[0]
+        d1 = points[i, 1] - center[1]
+        d2 = points[i, 2] - center[2]
+        c1 = d0 * U[0, 0] + d1 * U[1, 0] + d2 * U[2, 0]
+        c2 = d0 * U[0, 1] + d1 * U[1, 1] + d2 * U[2, 1]
+        c3 = d0 * U[0, 2] + d1 * U[1, 2] + d2 * U[2, 2]
+        S = covs[i]
+        # H = U^T S (rows u_j^T S), G = U^T S U
+        for j in range(3):
+            for b in range(3):
+                H[j, b] = U[0, j] * S[0, b] + U[1, j] * S[1, b] + U[2, j] * S[2, b]
+        for j in range(3):
+            for b in range(j, 3):
+                G[j, b] = H[j, 0] * U[0, b] + H[j, 1] * U[1, b] + H[j, 2] * U[2, b]
+        # eq. (11): d lambda_j / d p_i = (2/n) c_j u_j^T
+        ev[0] += c1 * c1 * G[0, 0]
+        ev[1] += c2 * c2 * G[1, 1]
+        ev[2] += c3 * c3 * G[2, 2]
+        # eq. (13): d n / d p_i = sum_m u_m g_m^T, g_m = (c1 u_m + c_m u1) / (n (lambda_1 - lambda_m))
+        # g_m^T S g_l = [c1^2 G_ml + c1 c_l G_m1 + c_m c1 G_1l + c_m c_l G_11] / (n^2 gap_m gap_l)
+        M22 += (c1 * c1 * G[1, 1] + 2.0 * c1 * c2 * G[0, 1] + c2 * c2 * G[0, 0]) * ig2 * ig2
+        M33 += (c1 * c1 * G[2, 2] + 2.0 * c1 * c3 * G[0, 2] + c3 * c3 * G[0, 0]) * ig3 * ig3
+        M23 += (c1 * c1 * G[1, 2] + c1 * c3 * G[0, 1] + c2 * c1 * G[0, 2] + c2 * c3 * G[0, 0]) * ig2 * ig3
+        for b in range(3):
+            N2[b] += (c1 * H[1, b] + c2 * H[0, b]) * ig2
+            N3[b] += (c1 * H[2, b] + c3 * H[0, b]) * ig3
+            for a in range(3):
+                Sq[a, b] += S[a, b]
+    f = 4.0 / (nf * nf)
+    eigvar[0] = f * ev[0]
+    eigvar[1] = f * ev[1]
+    eigvar[2] = f * ev[2]
+    for a in range(3):
+        for b in range(3):
+            u2a, u3a, u2b, u3b = U[a, 1], U[a, 2], U[b, 1], U[b, 2]
+            cov6[a, b] = M22 * u2a * u2b + M23 * (u2a * u3b + u3a * u2b) + M33 * u3a * u3b  # Sigma_nn
+            cov6[a, 3 + b] = (u2a * N2[b] + u3a * N3[b]) / nf  # Sigma_nq = sum_i J_i S_i / n
+            cov6[3 + b, a] = cov6[a, 3 + b]
+            cov6[3 + a, 3 + b] = Sq[a, b] / (nf * nf)  # Sigma_qq
+
+
+@njit(cache=True, nogil=True)
+def plane_rigorous_nb(points, covs):
+    """Rigorous plane statistics, O(n): (center, A, evals asc, evecs cols, cov6 over [n; q], eigvar).
+
+    centre and normalised covariance A = (1/n) sum (p - q)(p - q)^T (eq. (1)), eigen-decomposition,
+    eq. (11) for the eigenvalue variances and eq. (13) (BALM / VoxelMap) for the 6x6 covariance.
+    """
+    n = points.shape[0]
+    center = np.zeros(3)
+    for i in range(n):
+        for a in range(3):
+            center[a] += points[i, a]
+    for a in range(3):
+        center[a] /= n
+    A = np.zeros((3, 3))
+    for i in range(n):
+        d0 = points[i, 0] - center[0]
+        d1 = points[i, 1] - center[1]
+        d2 = points[i, 2] - center[2]
+        A[0, 0] += d0 * d0
+        A[0, 1] += d0 * d1
+        A[0, 2] += d0 * d2
+        A[1, 1] += d1 * d1
+        A[1, 2] += d1 * d2
+        A[2, 2] += d2 * d2
+    A[1, 0] = A[0, 1]
+    A[2, 0] = A[0, 2]
+    A[2, 1] = A[1, 2]
+    A /= n
+    evals = np.zeros(3)
+    evecs = np.zeros((3, 3))
+    plane_eigen_nb(A, evals, evecs)
+    cov6 = np.zeros((6, 6))
+    eigvar = np.zeros(3)
+    _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar)
+    return center, A, evals, evecs, cov6, eigvar
+
+
+@njit(cache=True, nogil=True)
+def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
+    """Rigorous recompute into a plane state in place, keeping the eigenvector signs continuous with the
+    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh)."""
+    c, a_, w, V, C6, ev = plane_rigorous_nb(points, covs)
+    prev = evecs.copy()
+    center[:] = c
+    A[:, :] = a_
+    evals[:] = w
+    evecs[:, :] = V
+    cov6[:, :] = C6
+    eigvar[:] = ev
+    if np.any(prev != 0.0):
+        for j in range(1, 3):
+            if V[0, j] * prev[0, j] + V[1, j] * prev[1, j] + V[2, j] * prev[2, j] < 0.0:
+                for a in range(3):
+                    evecs[a, j] = -evecs[a, j]
+        if V[0, 0] * prev[0, 0] + V[1, 0] * prev[1, 0] + V[2, 0] * prev[2, 0] < 0.0:
+            plane_flip_normal_nb(evecs, cov6)
+
+
+# ---------------------------------------------------------------------------------------------------
+# LUFA, eqs. (12), (14)-(20): O(1) per point
+# ---------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
+               full_rotation, increment_terms, rot_max):
+    kf = float(k)
+    U0 = evecs.copy()
+    L0 = evals.copy()
+    d = plane_welford_nb(k, center, A, p)  # eqs. (6), (8); d = p_k - m^{k-1}
+    plane_eigen_nb(A, evals, evecs)  # signs continuous with U0
+    U1 = evecs
+    l1, l2, l3 = evals[0], evals[1], evals[2]
+    # R[a, j] = u_a^{k-1} . u_j^k (signed)
+    R = U0.T @ U1
+    c = U1.T @ d  # c_j = Delta . u_j^k  (= d cos(phi_j^k))
+    c0 = U0.T @ d  # Delta . u_j^{k-1}
+    ig2 = _inv_gap(l1, l2, l3)
+    ig3 = _inv_gap(l1, l3, l3)
+    k2 = kf * kf
+    # ---- increment-magnitude tests: second terms of eq. (14) (normal, m = 2, 3) and eq. (9) (lambda_1)
+    t2 = 0.0
+    t3 = 0.0
+    tl = 0.0
+    for a in range(3):
+        x2 = (c[1] * U1[a, 0] + c[0] * U1[a, 1]) * ig2 / k2
+        x3 = (c[2] * U1[a, 0] + c[0] * U1[a, 2]) * ig3 / k2
+        xl = c0[0] * U1[a, 0] + c[0] * U0[a, 0]
+        t2 += x2 * x2
+        t3 += x3 * x3
+        tl += xl * xl
+    cos1 = R[0, 0]
+    if abs(cos1) < 1e-12:
+        return False
+    tl = np.sqrt(tl) / (k2 * abs(cos1))
+    if np.sqrt(t2) + np.sqrt(t3) > normal_threshold or tl > lambda_threshold:
+        return False
+    # eigenbasis rotation guard (dimensionless): eqs. (10), (15), (17) assume theta_j ~ 0 between steps
+    if max(abs(R[1, 2]), abs(R[2, 1]), abs(R[0, 1]), abs(R[0, 2])) > rot_max:
+        return False
+    # ---- new-point Jacobian of the normal, eq. (16): J_new = sum_m u_m a_m^T
+    #      a_m = (k-1)/k^2 (c_m u_1 + c_1 u_m) / (lambda_1 - lambda_m)
+    s = (kf - 1.0) / k2
+    Jn = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            Jn[a, b] = s * (U1[a, 1] * (c[1] * U1[b, 0] + c[0] * U1[b, 1]) * ig2
+                            + U1[a, 2] * (c[2] * U1[b, 0] + c[0] * U1[b, 2]) * ig3)
+    # ---- rescaling of the old Jacobians, eq. (15): J^k_i ~= Q J^{k-1}_i, Q = V^k W (V^{k-1})^T (eq. (38))
+    #      W_m = (k-1)/k (lambda_1^{k-1} - lambda_m^{k-1}) / (lambda_1^k - lambda_m^k) (u_m^k.u_m^{k-1})(u_1^{k-1}.u_1^k)
+    #      full_rotation keeps the signed in-plane block of R instead of its diagonal (exact to first order
+    #      when u2, u3 rotate in the plane, as they do when lambda_2 ~ lambda_3).
+    g0_2 = L0[0] - L0[1]
+    g0_3 = L0[0] - L0[2]
+    sc = (kf - 1.0) / kf * cos1
+    W = np.zeros((3, 3))  # in (new basis row m, old basis column a)
+    if full_rotation:
+        for m in range(1, 3):
+            igm = ig2 if m == 1 else ig3
+            W[m, 1] = sc * R[1, m] * g0_2 * igm
+            W[m, 2] = sc * R[2, m] * g0_3 * igm
+    else:
+        W[1, 1] = sc * R[1, 1] * g0_2 * ig2
+        W[2, 2] = sc * R[2, 2] * g0_3 * ig3
+    Q = U1 @ W @ U0.T
+    Snn = cov6[0:3, 0:3].copy()
+    Snq = cov6[0:3, 3:6].copy()
+    Sqq = cov6[3:6, 3:6].copy()
+    km1 = kf - 1.0
+    QSnq = Q @ Snq  # old n-q cross term, (k-1)/k scaling applied below
+    new_nn = Q @ Snn @ Q.T + Jn @ cov_p @ Jn.T  # eq. (18) / (20)
+    new_nq = (km1 / kf) * QSnq + (Jn @ cov_p) / kf  # eq. (20)
+    if increment_terms:
+        # second term of eq. (14) for the old points, the same for all i < k: T = -J_new / (k-1);
+        # sum_i J^{k-1}_i S_i = (k-1) Sigma_nq,  sum_i S_i = (k-1)^2 Sigma_qq
+        T = -Jn / km1
+        X = km1 * QSnq @ T.T
+        new_nn += X + X.T + (km1 * km1) * (T @ Sqq @ T.T)
+        new_nq += (km1 * km1 / kf) * (T @ Sqq)
+    new_qq = (km1 / kf) ** 2 * Sqq + cov_p / k2  # eqs. (19), (20)
+    for a in range(3):
+        for b in range(3):
+            cov6[a, b] = 0.5 * (new_nn[a, b] + new_nn[b, a])
+            cov6[a, 3 + b] = new_nq[a, b]
+            cov6[3 + b, a] = new_nq[a, b]
+            cov6[3 + a, 3 + b] = 0.5 * (new_qq[a, b] + new_qq[b, a])
+    # ---- eigenvalues, eq. (17) with the new-point Jacobian of eq. (12) (signed):
+    #      J_lambda_j = (k-1) / (k^2 cos theta_j) [ (Delta.u_j^{k-1}) u_j^k + (Delta.u_j^k) u_j^{k-1} ]
+    for j in range(3):
+        cj = R[j, j]
+        jl = np.empty(3)
+        if abs(cj) > 0.5:
+            for a in range(3):
+                jl[a] = s / cj * (c0[j] * U1[a, j] + c[j] * U0[a, j])
+        else:  # u_j swapped within a (near-)degenerate pair: the v-constant derivation of (12) breaks down;
+            for a in range(3):  # use its limit u^{k-1} = u^k
+                jl[a] = 2.0 * s * c[j] * U1[a, j]
+        v = 0.0
+        for a in range(3):
+            for b in range(3):
+                v += jl[a] * cov_p[a, b] * jl[b]
+        eigvar[j] = (km1 / kf) ** 2 * eigvar[j] + v  # eq. (17)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def plane_lufa_step_nb(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold):
+    """One LUFA step in place for the k-th point p (k = count after adding p) with covariance cov_p.
+
+    Always applies Welford (eqs. (6), (8)) and the eigen-decomposition (signs continuous). Returns False,
+    leaving cov6/eigvar untouched, when the increment test trips (|second term of eq. (14)| summed over
+    m = 2, 3 > normal_threshold, or |second term of eq. (9)| for lambda_1 > lambda_threshold): the caller
+    must then recompute rigorously. Otherwise updates cov6 (eqs. (15), (16), (18)-(20)) and eigvar
+    (eqs. (12), (17)) and returns True.
+    """
+    return _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
+                      True, True, ROT_MAX)
+
+
+# ---------------------------------------------------------------------------------------------------
+# update policy (§VI-C), batch form shared by IncrementalPlane and the voxel map
+# ---------------------------------------------------------------------------------------------------
+STATUS_FROZEN = 0  # point ignored: plane already holds n_max points
+STATUS_LUFA = 1  # covariance updated by LUFA
+STATUS_RIGOROUS = 2  # Welford only; plane flagged for a rigorous recompute
+
+
+@njit(cache=True, nogil=True)
+def plane_update_batch_nb(plane_idx, points, covs, count, center, A, evals, evecs, cov6, eigvar, n_since,
+                          needs_rigorous, n_min, n_ctn, n_max, lambda_threshold, normal_threshold, status):
+    """Add points (M, 3) with covariances (M, 3, 3) to planes plane_idx (M,), in order, O(1) per point.
+
+    Per-plane state arrays are indexed by plane: count (P,) int64, center (P,3), A (P,3,3), evals (P,3),
+    evecs (P,3,3), cov6 (P,6,6), eigvar (P,3), n_since (P,) int64 consecutive LUFA steps, needs_rigorous (P,)
+    bool. Policy: a plane holding n_max points is frozen (point ignored, status 0). Otherwise Welford always;
+    LUFA (status 1) unless the new count k <= n_min, n_since >= n_ctn, k == n_max, the increment test trips
+    or the plane is already flagged in this batch — then the plane is flagged needs_rigorous (status 2) and
+    takes Welford only for the rest of the batch. The caller then runs `plane_apply_rigorous_nb` once per
+    flagged plane on all its stored points (including this batch's), sets n_since = 0 and clears the flag.
+    Returns the number of ignored (frozen) points.
+    """
+    ignored = 0
+    for j in range(plane_idx.shape[0]):
+        i = plane_idx[j]
+        if count[i] >= n_max:
+            status[j] = STATUS_FROZEN
+            ignored += 1
+            continue
+        k = count[i] + 1
+        count[i] = k
+        if needs_rigorous[i] or k <= n_min or n_since[i] >= n_ctn or k >= n_max:
+            plane_welford_nb(k, center[i], A[i], points[j])
+            needs_rigorous[i] = True
+            status[j] = STATUS_RIGOROUS
+            continue
+        ok = plane_lufa_step_nb(k, center[i], A[i], evals[i], evecs[i], cov6[i], eigvar[i], points[j], covs[j],
+                                lambda_threshold, normal_threshold)
+        if ok:
+            n_since[i] += 1
+            status[j] = STATUS_LUFA
+        else:
+            needs_rigorous[i] = True
+            status[j] = STATUS_RIGOROUS
+    return ignored
+
+
+# ---------------------------------------------------------------------------------------------------
+# public Python API
+# ---------------------------------------------------------------------------------------------------
+def rigorous_plane_covariance(points, covs):
+    """(normal, center, eigenvalues asc, cov (6, 6) over [normal; center], eigenvalue_var (3,)) by eqs. (11), (13).
+
+    points (n, 3), covs (n, 3, 3); O(n). The normal is the eigenvector of the smallest eigenvalue, with
+    the sign returned by the eigen-solver (the n-q blocks of cov follow that sign).
+    """
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    cv = np.ascontiguousarray(np.asarray(covs, dtype=np.float64))
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 3:
+        raise ValueError(f"points must be (n >= 3, 3), got {pts.shape}")
+    if cv.shape != (pts.shape[0], 3, 3):
+        raise ValueError(f"covs must be ({pts.shape[0]}, 3, 3), got {cv.shape}")
+    center, _A, evals, evecs, cov6, eigvar = plane_rigorous_nb(pts, cv)
+    return evecs[:, 0].copy(), center, evals, cov6, eigvar
+
+
+class IncrementalPlane:
+    """One plane, updated point by point: Welford always, rigorous while count <= n_min, after n_ctn
+    consecutive LUFA steps or when the increment test trips, LUFA otherwise; frozen at n_max.
+
+    Built on the same kernels as the voxel map (`plane_update_batch_nb` + `plane_apply_rigorous_nb`).
+    Attributes: count, center, eigenvalues, normal, evecs, cov (6x6 over [n; q]), eigenvalue_var,
+    rigorous_updates, lufa_updates, ignored (points refused once frozen).
+    """
+
+    def __init__(self, n_min=200, n_ctn=100, n_max=1000, lambda_threshold=1e-3, normal_threshold=1e-3):
+        if not (0 < n_min < n_max) or n_ctn < 1:
+            raise ValueError(f"need 0 < n_min < n_max and n_ctn >= 1 (got {n_min}, {n_max}, {n_ctn})")
+        self.n_min, self.n_ctn, self.n_max = int(n_min), int(n_ctn), int(n_max)
+        self.lambda_threshold, self.normal_threshold = float(lambda_threshold), float(normal_threshold)
+        self._count = np.zeros(1, np.int64)
+        self._center = np.zeros((1, 3))
+        self._A = np.zeros((1, 3, 3))
+        self._evals = np.zeros((1, 3))
+        self._evecs = np.zeros((1, 3, 3))
+        self._cov6 = np.zeros((1, 6, 6))
+        self._eigvar = np.zeros((1, 3))
+        self._n_since = np.zeros(1, np.int64)
+        self._needs = np.zeros(1, np.bool_)
+        self._pts = np.zeros((self.n_max, 3))
+        self._covs = np.zeros((self.n_max, 3, 3))
+        self.rigorous_updates = 0
+        self.lufa_updates = 0
+        self.ignored = 0
+        self.last_status = None
+
+    # state views
+    count = property(lambda self: int(self._count[0]))
+    center = property(lambda self: self._center[0])
+    eigenvalues = property(lambda self: self._evals[0])
+    evecs = property(lambda self: self._evecs[0])
+    normal = property(lambda self: self._evecs[0][:, 0])
+    cov = property(lambda self: self._cov6[0])
+    eigenvalue_var = property(lambda self: self._eigvar[0])
+    frozen = property(lambda self: self.count >= self.n_max)
+
+    def add(self, point, cov):
+        """Add one point (3,) with covariance (3, 3). Returns 'lufa', 'rigorous' or 'frozen'."""
+        st = self.add_batch(np.asarray(point, dtype=np.float64).reshape(1, 3),
+                            np.asarray(cov, dtype=np.float64).reshape(1, 3, 3))
+        return st[0]
+
+    def add_batch(self, points, covs):
+        """Add many points; the rigorous recompute (if any) runs once at the end. Returns statuses."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        cv = np.ascontiguousarray(np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3))
+        if cv.shape[0] != pts.shape[0]:
+            raise ValueError("points and covs differ in length")
+        if not np.all(np.isfinite(pts)) or not np.all(np.isfinite(cv)):
+            raise ValueError("non-finite point or covariance")
+        m = pts.shape[0]
+        k0 = self.count
+        status = np.zeros(m, np.int64)
+        idx = np.zeros(m, np.int64)
+        self.ignored += plane_update_batch_nb(idx, pts, cv, self._count, self._center, self._A, self._evals,
+                                              self._evecs, self._cov6, self._eigvar, self._n_since, self._needs,
+                                              self.n_min, self.n_ctn, self.n_max, self.lambda_threshold,
+                                              self.normal_threshold, status)
+        taken = status != STATUS_FROZEN
+        nt = int(taken.sum())
+        self._pts[k0:k0 + nt] = pts[taken]
+        self._covs[k0:k0 + nt] = cv[taken]
+        self.lufa_updates += int((status == STATUS_LUFA).sum())
+        if self._needs[0]:
+            k = self.count
+            if k >= 3:
+                plane_apply_rigorous_nb(self._pts[:k], self._covs[:k], self._center[0], self._A[0],
+                                        self._evals[0], self._evecs[0], self._cov6[0], self._eigvar[0])
+                self.rigorous_updates += 1
+                self._n_since[0] = 0
+                self._needs[0] = False
+        names = np.array(["frozen", "lufa", "rigorous"])
+        self.last_status = names[status]
+        return self.last_status
+
+    def points(self):
+        """The stored points (count, 3) and covariances (count, 3, 3)."""
+        return self._pts[:self.count], self._covs[:self.count]
