@@ -1,0 +1,322 @@
+"""Scan pre-processing (paper §VI-A): finite/blind/decimation filters, per-point times, Ring FALS
+normals on all raw points, time sorting, and the voxel-grid downsampling of §VI / anchors §1.1.
+
+Input is a `Scan` whose `time` is already in seconds (the unit is detected in `io.pointcloud`).
+Every point that is dropped is counted in `PreprocessedScan.counters`.
+"""
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+from numba import njit
+
+from .measurements import Scan
+from .ring_fals import estimate_normals
+
+logger = logging.getLogger(__name__)
+
+_warned = set()
+
+
+def _warn_once(key, msg, *args):
+    if key not in _warned:
+        _warned.add(key)
+        logger.warning(msg, *args)
+
+
+@dataclass
+class PreprocessedScan:
+    """One scan ready for undistortion, in the LiDAR frame, sorted by time.
+
+    points:        (M, 3) float64.
+    times:         (M,) float64 offsets in s from the (possibly shifted) scan start, ascending.
+    normals:       (M, 3) float64 Ring FALS unit normals facing the sensor; NaN rows where unavailable.
+    intensity:     (M,) float32 (zeros when the cloud has none).
+    ring:          (M,) int64 range-image row of each point (-1 where the ring was out of range).
+    scan_duration: last point time in s (over all finite points), the scan end is stamp + this.
+    has_time:      False when the cloud had no per-point time (times are all 0: no undistortion).
+    stamp_shift:   seconds to add to `scan.stamp`: negative when the header stamp was at the scan
+                   end (offsets were <= 0) and the offsets were shifted so the earliest is 0.
+    counters:      nan_points, bad_ring_points, blind_points, far_points, filtered_points
+                   (removed by point_filter_num), no_normal_points (kept points without a normal),
+                   kept, derived_rings (1 if rings were derived from elevation), stamp_shift (s).
+    """
+
+    points: np.ndarray
+    times: np.ndarray
+    normals: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray
+    scan_duration: float
+    has_time: bool
+    stamp_shift: float = 0.0
+    counters: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def rings_from_elevation(points, n_rings, min_gap_frac=0.15):
+    """Ring index (0 = lowest beam) of every point of a spinning LiDAR without a ring field.
+
+    The elevations atan2(z, hypot(x, y)) of a spinning LiDAR form one tight cluster per beam.
+    The sorted elevations are cut at every gap wider than `min_gap_frac` of the mean beam
+    spacing (span / (n_rings - 1)); if that gives more than n_rings clusters (noise, outliers) only
+    the n_rings - 1 widest gaps are kept. The clusters are numbered from the bottom, so image rows
+    stay adjacent even when some beams returned nothing (those rows then stay empty at the top).
+    Non-finite points get -1. Works for non-uniform beam spacings as long as each beam's
+    elevations spread less than the gap to its neighbours.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n_rings = int(n_rings)
+    if n_rings < 1:
+        raise ValueError(f"n_rings must be >= 1, got {n_rings}")
+    out = np.full(pts.shape[0], -1, dtype=np.int64)
+    ok = np.all(np.isfinite(pts), axis=1) & (np.einsum("ij,ij->i", pts, pts) > 0.0)
+    if not ok.any():
+        return out
+    p = pts[ok]
+    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    if n_rings == 1:
+        out[ok] = 0
+        return out
+    s = np.sort(el)
+    gaps = np.diff(s)
+    span = s[-1] - s[0]
+    if span <= 0.0 or gaps.size == 0:
+        out[ok] = 0
+        return out
+    thr = min_gap_frac * span / (n_rings - 1)
+    cut = np.nonzero(gaps > thr)[0]
+    if cut.size > n_rings - 1:
+        widest = np.argsort(gaps[cut], kind="stable")[::-1][: n_rings - 1]
+        cut = np.sort(cut[widest])
+    if cut.size < n_rings - 1:
+        logger.debug("rings_from_elevation: %d elevation clusters for %d rings", cut.size + 1, n_rings)
+    bounds = 0.5 * (s[cut] + s[cut + 1])  # mid-gap boundaries, ascending
+    lab = np.searchsorted(bounds, el, side="right").astype(np.int64)
+    out[ok] = lab
+    return out
+
+
+def _decimate_mask(group, k):
+    """Keep every k-th point of each group (ring), in the order the points appear in the cloud."""
+    n = group.shape[0]
+    if k <= 1 or n == 0:
+        return np.ones(n, dtype=bool)
+    order = np.argsort(group, kind="stable")
+    g = group[order]
+    starts = np.r_[0, np.nonzero(np.diff(g))[0] + 1]
+    first = np.repeat(starts, np.diff(np.r_[starts, n]))
+    rank = np.arange(n) - first
+    keep = np.empty(n, dtype=bool)
+    keep[order] = (rank % k) == 0
+    return keep
+
+
+def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_normals=True,
+               max_range=math.inf, fals_window=3, fals_median=5) -> PreprocessedScan:
+    """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
+
+    Order: drop non-finite points (and non-finite times) -> Ring FALS on all finite points (when
+    `compute_normals`; rings come from the cloud or, if absent, from the elevations) -> shift the
+    offsets if the header stamp was at the scan end -> drop points closer than `blind` or farther
+    than `max_range` -> keep every `point_filter_num`-th point of each ring -> sort by time.
+    Points without a normal are kept (and counted); the reference drops them.
+    """
+    pts = np.asarray(scan.points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"scan.points must be (N, 3), got {pts.shape}")
+    blind = float(blind)
+    point_filter_num = int(point_filter_num)
+    if not (blind >= 0.0):
+        raise ValueError(f"blind must be >= 0, got {blind}")
+    if point_filter_num < 1:
+        raise ValueError(f"point_filter_num must be >= 1, got {point_filter_num}")
+    n_rings = int(n_rings)
+    n = pts.shape[0]
+    counters = {"input_points": n, "nan_points": 0, "bad_ring_points": 0, "blind_points": 0,
+                "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "kept": 0,
+                "derived_rings": 0, "stamp_shift": 0.0}
+
+    def _field(a, name, dtype):
+        if a is None:
+            return None
+        a = np.asarray(a)
+        if a.shape != (n,):
+            raise ValueError(f"scan.{name} must have shape ({n},), got {a.shape}")
+        return a.astype(dtype, copy=False)
+
+    time_ = _field(scan.time, "time", np.float64)
+    ring_ = _field(scan.ring, "ring", np.int64)
+    inten = _field(scan.intensity, "intensity", np.float32)
+
+    finite = np.all(np.isfinite(pts), axis=1)
+    if time_ is not None:
+        finite &= np.isfinite(time_)
+    counters["nan_points"] = int(n - np.count_nonzero(finite))
+    idx = np.nonzero(finite)[0]
+    p = pts[idx]
+
+    if ring_ is None:
+        ring = rings_from_elevation(p, n_rings)
+        counters["derived_rings"] = 1
+        _warn_once("derived_rings", "cloud has no ring field: rings derived from elevation angles")
+    else:
+        ring = ring_[idx].copy()
+    bad_ring = (ring < 0) | (ring >= n_rings)
+    counters["bad_ring_points"] = int(np.count_nonzero(bad_ring))
+    if counters["bad_ring_points"] and ring_ is not None:
+        _warn_once("bad_ring", "ring values outside [0, %d): those points get no normal", n_rings)
+    ring[bad_ring] = -1
+
+    if compute_normals and p.shape[0] > 0:
+        normals = estimate_normals(p, ring, n_rings, n_cols, window=fals_window, median=fals_median)
+    else:
+        normals = np.full((p.shape[0], 3), np.nan)
+
+    has_time = time_ is not None
+    if has_time:
+        t = time_[idx]
+        shift = 0.0
+        if t.size and t.min() < 0.0:
+            # header stamp at (or inside) the scan: offsets relative to the earliest point instead
+            shift = float(t.min())
+            t = t - shift
+        counters["stamp_shift"] = shift
+        scan_duration = float(t.max()) if t.size else 0.0
+    else:
+        t = np.zeros(p.shape[0])
+        shift = 0.0
+        scan_duration = 0.0
+
+    r2 = np.einsum("ij,ij->i", p, p)
+    near = r2 < blind * blind
+    far = ~near & (r2 > float(max_range) ** 2)
+    counters["blind_points"] = int(np.count_nonzero(near))
+    counters["far_points"] = int(np.count_nonzero(far))
+    sel = np.nonzero(~near & ~far)[0]
+
+    keep = _decimate_mask(ring[sel], point_filter_num)
+    counters["filtered_points"] = int(sel.size - np.count_nonzero(keep))
+    sel = sel[keep]
+
+    order = np.argsort(t[sel], kind="stable")
+    sel = sel[order]
+    out_normals = normals[sel]
+    counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(out_normals[:, 0])))
+    counters["kept"] = int(sel.size)
+    out_int = inten[idx][sel] if inten is not None else np.zeros(sel.size, dtype=np.float32)
+    return PreprocessedScan(points=p[sel], times=t[sel], normals=out_normals, intensity=out_int,
+                            ring=ring[sel], scan_duration=scan_duration, has_time=has_time,
+                            stamp_shift=shift, counters=counters)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_reduce(points, times, normals, intensity, order, starts, out_p, out_t, out_n, out_i):
+    """Per group of `order[starts[g]:starts[g+1]]`: centroid, mean time, mean intensity, mean valid normal."""
+    G = starts.shape[0] - 1
+    for g in range(G):
+        a = starts[g]
+        b = starts[g + 1]
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        st = 0.0
+        si = 0.0
+        nx = 0.0
+        ny = 0.0
+        nz = 0.0
+        nv = 0
+        for q in range(a, b):
+            i = order[q]
+            sx += points[i, 0]
+            sy += points[i, 1]
+            sz += points[i, 2]
+            st += times[i]
+            si += intensity[i]
+            if np.isfinite(normals[i, 0]) and np.isfinite(normals[i, 1]) and np.isfinite(normals[i, 2]):
+                nx += normals[i, 0]
+                ny += normals[i, 1]
+                nz += normals[i, 2]
+                nv += 1
+        m = b - a
+        out_p[g, 0] = sx / m
+        out_p[g, 1] = sy / m
+        out_p[g, 2] = sz / m
+        out_t[g] = st / m
+        out_i[g] = si / m
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nv > 0 and nn > 1e-9:
+            out_n[g, 0] = nx / nn
+            out_n[g, 1] = ny / nn
+            out_n[g, 2] = nz / nn
+        else:
+            out_n[g, 0] = np.nan
+            out_n[g, 1] = np.nan
+            out_n[g, 2] = np.nan
+
+
+def voxel_downsample(points, times, normals, leaf, intensity=None):
+    """Voxel-grid downsampling (PCL VoxelGrid as in the reference, anchors §1.1 step 6), normals kept unit.
+
+    One output point per occupied leaf voxel (key floor(p / leaf)): the centroid of its members,
+    their mean time, and the mean of their valid normals renormalised to unit length (NaN when no
+    member has a normal; the reference leaves the averaged normal unnormalised, anchors §7.8).
+    Outputs are sorted by time ascending. leaf == 0 returns time-sorted copies.
+    Returns (points, times, normals), plus intensity (mean per voxel) when `intensity` is given.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {pts.shape}")
+    n = pts.shape[0]
+    t = np.ascontiguousarray(times, dtype=np.float64)
+    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    if t.shape != (n,) or nrm.shape != (n, 3):
+        raise ValueError(f"times must be ({n},) and normals ({n}, 3), got {t.shape} and {nrm.shape}")
+    inten = None
+    if intensity is not None:
+        inten = np.ascontiguousarray(intensity, dtype=np.float64)
+        if inten.shape != (n,):
+            raise ValueError(f"intensity must be ({n},), got {inten.shape}")
+    leaf = float(leaf)
+    if not (leaf >= 0.0) or not math.isfinite(leaf):
+        raise ValueError(f"leaf must be a finite size >= 0, got {leaf}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("voxel_downsample needs finite points (preprocess drops the others)")
+
+    if leaf == 0.0 or n == 0:
+        o = np.argsort(t, kind="stable")
+        res = (pts[o].copy(), t[o].copy(), nrm[o].copy())
+        if inten is not None:
+            return res + (inten[o].astype(np.float32),)
+        return res
+
+    keys = np.floor(pts / leaf).astype(np.int64)
+    kmin = keys.min(axis=0)
+    ext = keys.max(axis=0) - kmin + 1
+    k = keys - kmin
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
+        packed = (k[:, 0] * ext[1] + k[:, 1]) * ext[2] + k[:, 2]
+        order = np.argsort(packed, kind="stable")
+        sk = packed[order]
+        bound = np.nonzero(sk[1:] != sk[:-1])[0] + 1
+    else:  # a cloud too large to pack in 62 bits: lexicographic sort of the three keys
+        order = np.lexsort((k[:, 2], k[:, 1], k[:, 0]))
+        sk = k[order]
+        bound = np.nonzero(np.any(sk[1:] != sk[:-1], axis=1))[0] + 1
+    starts = np.r_[0, bound, n].astype(np.int64)
+    G = starts.size - 1
+    out_p = np.empty((G, 3))
+    out_t = np.empty(G)
+    out_n = np.empty((G, 3))
+    out_i = np.empty(G)
+    _voxel_reduce(pts, t, nrm, inten if inten is not None else np.zeros(n), order.astype(np.int64),
+                  starts, out_p, out_t, out_n, out_i)
+    o = np.argsort(out_t, kind="stable")
+    res = (out_p[o], out_t[o], out_n[o])
+    if inten is not None:
+        return res + (out_i[o].astype(np.float32),)
+    return res
