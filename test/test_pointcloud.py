@@ -344,3 +344,16 @@ def test_empty_cloud():
     msg.data = b""
     s = pc.pointcloud2_to_scan(msg)
     assert len(s) == 0 and s.points.shape == (0, 3)
+
+
+def test_rosbags_path_needs_no_rclpy(monkeypatch):
+    import sys
+
+    for mod in ("rclpy", "sensor_msgs", "sensor_msgs.msg", "std_msgs", "std_msgs.msg", "builtin_interfaces", "builtin_interfaces.msg"):
+        monkeypatch.setitem(sys.modules, mod, None)  # any import of these now raises ImportError
+    pts, inten, ring, t = random_cloud(100)
+    msg = pc.to_pointcloud2(pc.cloud_array(pts, inten, ring, t, layout="ouster"), 1.0, "l", ts().types["sensor_msgs/msg/PointCloud2"])
+    s = pc.pointcloud2_to_scan(msg)
+    np.testing.assert_allclose(s.time, t, atol=1e-9)
+    with pytest.raises(ImportError):
+        import sensor_msgs.msg  # noqa: F401  (the block is effective)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import struct
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Optional
 
@@ -50,47 +51,388 @@ def _one_line(err: BaseException) -> str:
 
 
 # ----------------------------------------------------------------------------------------
+# recovery: scan truncated / unindexed files record by record (slow path, file order)
+# ----------------------------------------------------------------------------------------
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class _Scan:
+    """State of one recovery scan: `truncated` is set when a record was cut off."""
+
+    def __init__(self):
+        self.truncated = False
+        self.unreadable = 0
+
+
+def _decompress(data: bytes, compression: str, scan: _Scan) -> Optional[bytes]:
+    if compression in ("", "none"):
+        return data
+    try:
+        if compression == "bz2":
+            import bz2
+
+            return bz2.decompress(data)
+        if compression == "zstd":
+            from rosbags.rosbag2.storage_mcap import zstd  # whichever zstd rosbags uses
+
+            return zstd.decompress(data)
+        if compression == "lz4":
+            import lz4.frame  # optional
+
+            return lz4.frame.decompress(data)
+    except Exception as err:  # noqa: BLE001
+        log.warning("cannot decompress a %s chunk while recovering: %s", compression, _one_line(err))
+    scan.unreadable += 1
+    return None
+
+
+def _mcap_string(buf: bytes, pos: int) -> tuple:
+    (n,) = struct.unpack_from("<I", buf, pos)
+    end = pos + 4 + n
+    if end > len(buf):
+        raise struct.error("string past record end")
+    return buf[pos + 4:end].decode(), end
+
+
+def _mcap_records(buf: bytes, schemas: dict, channels: dict, scan: _Scan) -> Iterator[tuple]:
+    """Messages (topic, msgtype, t_ns, data) from a run of MCAP records inside a chunk."""
+    pos, n = 0, len(buf)
+    while pos < n:
+        if pos + 9 > n:
+            scan.truncated = True
+            return
+        op = buf[pos]
+        (length,) = struct.unpack_from("<Q", buf, pos + 1)
+        body = buf[pos + 9:pos + 9 + length]
+        if len(body) < length:
+            scan.truncated = True
+            return
+        pos += 9 + length
+        yield from _mcap_record(op, body, schemas, channels, scan)
+
+
+def _mcap_record(op: int, body: bytes, schemas: dict, channels: dict, scan: _Scan) -> Iterator[tuple]:
+    try:
+        if op == 0x03:  # Schema: id, name, encoding, data
+            (sid,) = struct.unpack_from("<H", body, 0)
+            schemas[sid] = _mcap_string(body, 2)[0]
+        elif op == 0x04:  # Channel: id, schema_id, topic, message_encoding, metadata
+            cid, sid = struct.unpack_from("<HH", body, 0)
+            channels[cid] = (_mcap_string(body, 4)[0], schemas.get(sid, ""))
+        elif op == 0x05:  # Message: channel_id, sequence, log_time, publish_time, data
+            cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
+            if cid not in channels:
+                scan.unreadable += 1
+                return
+            topic, msgtype = channels[cid]
+            yield topic, msgtype, log_time, body[22:]
+    except (struct.error, UnicodeDecodeError):
+        scan.unreadable += 1
+
+
+def _scan_mcap(path: Path, scan: _Scan) -> Iterator[tuple]:
+    schemas: dict = {}
+    channels: dict = {}
+    with open(path, "rb") as f:
+        if f.read(8) != _MCAP_MAGIC:
+            raise BagError(f"{path} is not an MCAP file (bad magic)")
+        while True:
+            head = f.read(9)
+            if not head:
+                return
+            if len(head) < 9:
+                scan.truncated = True
+                return
+            op = head[0]
+            (length,) = struct.unpack_from("<Q", head, 1)
+            if op in (0x02, 0x0F):  # Footer, DataEnd: the summary section follows
+                return
+            if op not in (0x03, 0x04, 0x05, 0x06):
+                f.seek(length, 1)
+                continue
+            body = f.read(length)
+            if op != 0x06:
+                if len(body) < length:
+                    scan.truncated = True
+                    return
+                yield from _mcap_record(op, body, schemas, channels, scan)
+                continue
+            # Chunk: start, end, uncompressed_size, crc, compression, records
+            try:
+                comp, p = _mcap_string(body, 28)
+                (rlen,) = struct.unpack_from("<Q", body, p)
+            except struct.error:
+                scan.truncated = True
+                return
+            records = body[p + 8:p + 8 + rlen]
+            if len(records) < rlen:  # cut inside the chunk: parse what is there if uncompressed
+                scan.truncated = True
+                if comp == "":
+                    yield from _mcap_records(records, schemas, channels, scan)
+                return
+            data = _decompress(records, comp, scan)
+            if data is not None:
+                yield from _mcap_records(data, schemas, channels, scan)
+
+
+def _ros1_header(buf: bytes) -> dict:
+    out, pos = {}, 0
+    while pos + 4 <= len(buf):
+        (n,) = struct.unpack_from("<I", buf, pos)
+        field = buf[pos + 4:pos + 4 + n]
+        pos += 4 + n
+        name, _, value = field.partition(b"=")
+        out[name.decode(errors="replace")] = value
+    return out
+
+
+def _ros1_msgtype(name: str) -> str:
+    pkg, _, msg = name.partition("/")
+    return f"{pkg}/msg/{msg}" if "/msg/" not in name else name
+
+
+def _ros1_records(read, conns: dict, scan: _Scan, in_chunk: bool) -> Iterator[tuple]:
+    """Messages (topic, msgtype, t_ns, ros1_data) from ROS 1 records; `read(n)` returns bytes."""
+    while True:
+        raw = read(4)
+        if not raw:
+            return
+        if len(raw) < 4:
+            scan.truncated = True
+            return
+        (hlen,) = struct.unpack("<I", raw)
+        header = read(hlen)
+        raw = read(4)
+        if len(header) < hlen or len(raw) < 4:
+            scan.truncated = True
+            return
+        (dlen,) = struct.unpack("<I", raw)
+        hdr = _ros1_header(header)
+        op = hdr.get("op", b"\x00")[0]
+        data = read(dlen)
+        partial = len(data) < dlen
+        if op == 0x05 and not in_chunk:  # Chunk
+            comp = hdr.get("compression", b"none").decode()
+            if partial:
+                scan.truncated = True
+                if comp == "none":
+                    yield from _ros1_records(_reader(data), conns, scan, True)
+                return
+            payload = _decompress(data, comp, scan)
+            if payload is not None:
+                yield from _ros1_records(_reader(payload), conns, scan, True)
+            continue
+        if partial:
+            if op not in (0x04, 0x06, 0x07):  # a cut index/connection record loses no message
+                scan.truncated = True
+            return
+        try:
+            if op == 0x07:  # Connection
+                (cid,) = struct.unpack("<I", hdr["conn"])
+                conns[cid] = (hdr["topic"].decode(), _ros1_msgtype(_ros1_header(data)["type"].decode()))
+            elif op == 0x02:  # Message data
+                (cid,) = struct.unpack("<I", hdr["conn"])
+                sec, nsec = struct.unpack("<II", hdr["time"])
+                if cid not in conns:
+                    scan.unreadable += 1
+                    continue
+                topic, msgtype = conns[cid]
+                yield topic, msgtype, sec * 1_000_000_000 + nsec, data
+        except (KeyError, struct.error, UnicodeDecodeError):
+            scan.unreadable += 1
+
+
+def _reader(buf: bytes):
+    pos = [0]
+
+    def read(n: int) -> bytes:
+        out = buf[pos[0]:pos[0] + n]
+        pos[0] += len(out)
+        return out
+
+    return read
+
+
+def _scan_ros1(path: Path, scan: _Scan) -> Iterator[tuple]:
+    with open(path, "rb") as f:
+        if f.readline() != b"#ROSBAG V2.0\n":
+            raise BagError(f"{path} is not a ROS 1 bag (bad version line)")
+        yield from _ros1_records(f.read, {}, scan, False)
+
+
+def _scan_sqlite(path: Path, scan: _Scan) -> Iterator[tuple]:
+    """Rows of a truncated .db3: pad a copy to its page count, then read row by row."""
+    import shutil
+    import sqlite3
+    import tempfile
+
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if not head.startswith(b"SQLite format 3\x00"):
+        raise BagError(f"{path} is not an SQLite database")
+    (page_size,) = struct.unpack_from(">H", head, 16)
+    page_size = 65536 if page_size == 1 else page_size
+    (pages,) = struct.unpack_from(">I", head, 28)
+    with tempfile.TemporaryDirectory(prefix="loglio2_recover_") as tmp:
+        copy = Path(tmp) / "bag.db3"
+        shutil.copyfile(path, copy)
+        size = copy.stat().st_size
+        if size < page_size * pages:
+            with open(copy, "ab") as f:
+                f.truncate(page_size * pages)
+        conn = sqlite3.connect(f"file:{copy}?mode=ro", uri=True)
+        try:
+            try:
+                topics = {i: (n, t) for i, n, t in conn.execute("SELECT id, name, type FROM topics")}
+            except sqlite3.DatabaseError as err:
+                raise BagError(f"{path}: topics table unreadable: {_one_line(err)}") from None
+            rows = []
+            try:
+                for row in conn.execute("SELECT id, topic_id, timestamp FROM messages ORDER BY timestamp"):
+                    rows.append(row)
+            except sqlite3.DatabaseError:
+                rows = []
+                try:
+                    for row in conn.execute("SELECT id, topic_id, timestamp FROM messages"):
+                        rows.append(row)
+                except sqlite3.DatabaseError:
+                    scan.truncated = True
+            good = [r for r in rows if None not in r]
+            scan.unreadable += len(rows) - len(good)
+            good.sort(key=lambda r: r[2])
+            for mid, tid, t_ns in good:
+                try:
+                    (data,) = conn.execute("SELECT data FROM messages WHERE id=?", (mid,)).fetchone()
+                except (sqlite3.DatabaseError, TypeError):
+                    scan.unreadable += 1
+                    continue
+                if tid not in topics or not isinstance(data, (bytes, memoryview)) or len(data) < 4:
+                    scan.unreadable += 1
+                    continue
+                yield topics[tid][0], topics[tid][1], int(t_ns), data
+        finally:
+            conn.close()
+
+
+# ----------------------------------------------------------------------------------------
 # reading
 # ----------------------------------------------------------------------------------------
-def _resolve(path: Path) -> Path:
-    """The path rosbags' AnyReader takes: a ROS 1 .bag file or a ROS 2 bag directory."""
+def _resolve(path: Path) -> tuple:
+    """(kind, path): ("any", p) for rosbags' AnyReader (ROS 1 .bag or ROS 2 directory), or
+    ("scan", [files]) for storage files that have no metadata.yaml (crashed recording)."""
     if not path.exists():
         raise BagError(f"bag not found: {path}")
     if path.is_dir():
         if (path / "metadata.yaml").is_file():
-            return path
-        files = sorted(p.name for p in path.iterdir())[:5]
-        raise BagError(f"{path} is not a ROS 2 bag directory (no metadata.yaml; contains {files})")
+            return "any", path
+        files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+        if files:
+            return "scan", files
+        names = sorted(p.name for p in path.iterdir())[:5]
+        raise BagError(f"{path} is not a bag directory (no metadata.yaml, no .mcap/.db3; contains {names})")
     if path.suffix == ".bag":
-        return path
+        return "any", path
     if path.suffix in (".mcap", ".db3"):
         if (path.parent / "metadata.yaml").is_file():
-            return path.parent
-        raise BagError(
-            f"{path}: a single {path.suffix} file without metadata.yaml is not readable with rosbags; "
-            "pass the bag directory"
-        )
-    raise BagError(f"{path} is not a bag (expected a ROS 2 bag directory or a ROS 1 .bag file)")
+            return "any", path.parent
+        return "scan", [path]
+    raise BagError(f"{path} is not a bag (expected a ROS 2 bag directory, .mcap, .db3 or a ROS 1 .bag)")
+
+
+def _storage_files(path: Path) -> tuple:
+    """Storage files and {topic: message_count} of a ROS 2 bag directory, from metadata.yaml if readable."""
+    counts: dict = {}
+    files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    try:
+        import yaml
+
+        info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        listed = [path / Path(x).name for x in info.get("relative_file_paths", [])]
+        files = [p for p in listed if p.exists()] or files
+        for t in info.get("topics_with_message_count", []):
+            counts[t["topic_metadata"]["name"]] = int(t["message_count"])
+    except Exception as err:  # noqa: BLE001 - damaged metadata: scan the files alone
+        log.debug("metadata.yaml of %s unusable: %s", path, _one_line(err))
+    return files, counts
 
 
 class BagReader:
-    """Open bag (use `open_bag`). `.skipped` counts messages that could not be read."""
+    """Open bag (use `open_bag`). `.skipped` counts messages that could not be read.
+
+    A bag rosbags cannot open (truncated file, missing index or metadata.yaml) is read by
+    scanning its records in file order (`.recovered` is True); readable messages before the
+    damage are yielded and the rest counted in `.skipped`.
+    """
 
     def __init__(self, path: Any):
         from rosbags.highlevel import AnyReader
 
         self.path = Path(path)
-        resolved = _resolve(self.path)
+        kind, target = _resolve(self.path)
         self.skipped = 0
-        self.is_ros1 = resolved.suffix == ".bag"
+        self.recovered = False
+        self._reader = None
+        self._expected: dict = {}
+        self.is_ros1 = kind == "any" and target.suffix == ".bag"
+        if kind == "any":
+            try:
+                reader = AnyReader([target], default_typestore=typestore())
+                reader.open()
+                self._reader = reader
+            except Exception as err:  # noqa: BLE001 - rosbags raises many types for bad files
+                reason = _one_line(err)
+                if self.is_ros1:
+                    files = [target]
+                else:
+                    files, self._expected = _storage_files(target)
+                if not files:
+                    raise BagError(f"cannot open bag {self.path}: {reason}") from None
+                self._start_scan(files, f"rosbags cannot open it ({reason})")
+        else:
+            self._start_scan(target, "no metadata.yaml")
+        if self._reader is not None:
+            self._conns: dict = {}
+            for c in self._reader.connections:
+                self._conns.setdefault(c.topic, c.msgtype)
+
+    # recovery --------------------------------------------------------------------------
+    def _start_scan(self, files: list, why: str) -> None:
+        self._files = list(files)
+        self.recovered = True
+        if any(f.suffix == ".bag" for f in self._files):
+            self.is_ros1 = True
+        topics: dict = {}
+        counts: dict = {}
+        t_min, t_max, n = None, None, 0
+        scan = _Scan()
         try:
-            self._reader = AnyReader([resolved], default_typestore=typestore())
-            self._reader.open()
-        except BagError:
-            raise
-        except Exception as err:  # noqa: BLE001 - rosbags raises many types for bad files
-            raise BagError(f"cannot open bag {self.path} (corrupt or not a bag): {_one_line(err)}") from None
-        self._conns = {c.topic: c for c in self._reader.connections}
+            for topic, msgtype, t_ns, _ in self._scan_all(scan):
+                topics.setdefault(topic, msgtype)
+                counts[topic] = counts.get(topic, 0) + 1
+                t_min = t_ns if t_min is None else min(t_min, t_ns)
+                t_max = t_ns if t_max is None else max(t_max, t_ns)
+                n += 1
+        except BagError as err:
+            raise BagError(f"cannot open bag {self.path}: {why}; {err}") from None
+        if n == 0:
+            raise BagError(f"cannot open bag {self.path} (corrupt, no readable messages): {why}")
+        self._conns = topics
+        self._counts = counts
+        self._t_range = (t_min, t_max)
+        lost = sum(max(self._expected.get(t, 0) - counts.get(t, 0), 0) for t in self._expected)
+        log.warning(
+            "bag %s is damaged or unindexed (%s): read by scanning, %d messages readable%s",
+            self.path.name, why, n, f", {lost} missing" if lost else (", tail truncated" if scan.truncated else ""),
+        )
+
+    def _scan_all(self, scan: _Scan) -> Iterator[tuple]:
+        for f in self._files:
+            if f.suffix == ".mcap":
+                yield from _scan_mcap(f, scan)
+            elif f.suffix == ".db3":
+                yield from _scan_sqlite(f, scan)
+            else:
+                yield from _scan_ros1(f, scan)
 
     # context manager -------------------------------------------------------------------
     def __enter__(self) -> "BagReader":
@@ -110,67 +452,97 @@ class BagReader:
     # metadata --------------------------------------------------------------------------
     def topics(self) -> dict:
         """{topic: msgtype}"""
-        return {t: c.msgtype for t, c in sorted(self._conns.items())}
+        return dict(sorted(self._conns.items()))
 
     @property
     def start_s(self) -> float:
+        if self.recovered:
+            return self._t_range[0] * 1e-9
         return self._reader.start_time * 1e-9
 
     @property
     def duration_s(self) -> float:
+        if self.recovered:
+            return (self._t_range[1] - self._t_range[0]) * 1e-9
         return self._reader.duration * 1e-9
 
     @property
     def message_count(self) -> int:
+        if self.recovered:
+            return int(sum(self._counts.values()))
         return int(self._reader.message_count)
 
     def _describe_topics(self) -> str:
         return ", ".join(f"{t} ({m})" for t, m in self.topics().items()) or "none"
 
-    def _connections(self, topics: Iterable[str], expected: Optional[dict] = None) -> list:
-        conns = []
+    def _check_topics(self, topics: Iterable[str], expected: Optional[dict] = None) -> list:
+        topics = list(topics)
         for topic in topics:
-            all_c = [c for c in self._reader.connections if c.topic == topic]
-            if not all_c:
+            if topic not in self._conns:
                 raise BagError(f"topic {topic!r} not in bag {self.path.name}; topics found: {self._describe_topics()}")
-            if expected and topic in expected and all_c[0].msgtype != expected[topic]:
+            if expected and topic in expected and self._conns[topic] != expected[topic]:
                 raise BagError(
-                    f"topic {topic!r} has type {all_c[0].msgtype}, expected {expected[topic]}"
+                    f"topic {topic!r} has type {self._conns[topic]}, expected {expected[topic]}"
                     f"; topics found: {self._describe_topics()}"
                 )
-            conns.extend(all_c)
-        return conns
+        return topics
 
-    def _iter(self, conns: list) -> Iterator:
-        """(connection, t_ns, raw) in time order; stops at a read error, counting the rest."""
+    def _iter(self, topics: list) -> Iterator[tuple]:
+        """(topic, msgtype, t_ns, raw, raw_is_ros1) in bag order; read errors end the stream, counted."""
+        wanted = set(topics)
+        if self.recovered:
+            scan = _Scan()
+            got: dict = {}
+            for topic, msgtype, t_ns, raw in self._scan_all(scan):
+                if topic in wanted:
+                    got[topic] = got.get(topic, 0) + 1
+                    yield topic, msgtype, t_ns, raw, self.is_ros1
+            damaged = int(scan.truncated) + scan.unreadable
+            if self._expected:  # metadata.yaml knows how many there were
+                lost = max(sum(max(self._expected.get(t, 0) - got.get(t, 0), 0) for t in wanted), damaged if got else 0)
+            else:
+                lost = damaged
+            if lost:
+                self.skipped += lost
+                log.warning("bag %s: %d unreadable message(s) on %s", self.path.name, lost, ", ".join(sorted(wanted)))
+            return
+        conns = [c for c in self._reader.connections if c.topic in wanted]
         expected = sum(int(getattr(c, "msgcount", 0) or 0) for c in conns)
         seen = 0
         gen = self._reader.messages(connections=conns)
         while True:
             try:
-                item = next(gen)
+                conn, t_ns, raw = next(gen)
             except StopIteration:
                 return
-            except Exception as err:  # noqa: BLE001 - truncated/corrupt storage
+            except Exception as err:  # noqa: BLE001 - corrupt storage
                 lost = max(expected - seen, 1)
                 self.skipped += lost
                 log.warning("bag %s: read error after %d messages, %d unreadable: %s", self.path.name, seen, lost, _one_line(err))
                 return
             seen += 1
-            yield item
+            yield conn.topic, conn.msgtype, t_ns, raw, self.is_ros1
 
     def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple]:
-        """(topic, t_ns, cdr_bytes, msgtype) in bag time order; ROS 1 payloads converted to CDR."""
+        """(topic, t_ns, cdr_bytes, msgtype) in bag order; ROS 1 payloads converted to CDR."""
         ts = typestore()
-        for conn, t_ns, raw in self._iter(self._connections(list(topics))):
-            if self.is_ros1:
+        for topic, msgtype, t_ns, raw, ros1 in self._iter(self._check_topics(topics)):
+            if ros1:
                 try:
-                    raw = ts.ros1_to_cdr(raw, conn.msgtype)  # on the ROS 2 store (drops Header.seq)
+                    raw = ts.ros1_to_cdr(raw, msgtype)  # on the ROS 2 store (drops Header.seq)
                 except Exception as err:  # noqa: BLE001
                     self.skipped += 1
-                    log.warning("bag %s: cannot convert %s message at %d ns: %s", self.path.name, conn.topic, t_ns, _one_line(err))
+                    log.warning("bag %s: cannot convert %s message at %d ns: %s", self.path.name, topic, t_ns, _one_line(err))
                     continue
-            yield conn.topic, int(t_ns), bytes(raw), conn.msgtype
+            yield topic, int(t_ns), bytes(raw), msgtype
+
+    def _deserialize(self, raw: Any, msgtype: str, ros1: bool) -> Any:
+        if not self.recovered:
+            return self._reader.deserialize(raw, msgtype)
+        ts = typestore()
+        if ros1:
+            raw = ts.ros1_to_cdr(raw, msgtype)
+        return ts.deserialize_cdr(raw, msgtype)
 
     def records(
         self, lidar_topic: str, imu_topic: str, time_offset: float = 0.0, lidar_type: Any = "auto"
@@ -179,12 +551,11 @@ class BagReader:
 
         Imu t is its header stamp (s). Unreadable messages are skipped and counted in `.skipped`.
         """
-        conns = self._connections([lidar_topic, imu_topic], {lidar_topic: POINTCLOUD2, imu_topic: IMU})
-        deser = self._reader.deserialize
-        for conn, t_ns, raw in self._iter(conns):
+        topics = self._check_topics([lidar_topic, imu_topic], {lidar_topic: POINTCLOUD2, imu_topic: IMU})
+        for topic, msgtype, t_ns, raw, ros1 in self._iter(topics):
             try:
-                msg = deser(raw, conn.msgtype)
-                if conn.topic == lidar_topic:
+                msg = self._deserialize(raw, msgtype, ros1)
+                if topic == lidar_topic:
                     rec = ("scan", pointcloud2_to_scan(msg, time_offset=time_offset, lidar_type=lidar_type))
                 else:
                     st = msg.header.stamp
@@ -199,7 +570,7 @@ class BagReader:
                 continue
             except Exception as err:  # noqa: BLE001 - corrupt payload
                 self.skipped += 1
-                log.warning("bag %s: unreadable %s message at %d ns skipped: %s", self.path.name, conn.topic, t_ns, _one_line(err))
+                log.warning("bag %s: unreadable %s message at %d ns skipped: %s", self.path.name, topic, t_ns, _one_line(err))
                 continue
             yield rec
 
