@@ -51,26 +51,35 @@ def plane_colors(trace_nn: np.ndarray, alpha: float = ALPHA) -> np.ndarray:
     return np.concatenate([jet(t), np.full((t.size, 1), alpha)], axis=1)
 
 
-def plane_bases(evecs: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) right-handed marker bases: columns [u3 (max), u2 (mid), u3 x u2 (= +-u1, normal)].
-
-    `evecs` columns are the eigenvectors for ascending eigenvalues [u1, u2, u3].
-    """
-    E = np.asarray(evecs, dtype=float).reshape(-1, 3, 3)
-    u2, u3 = E[:, :, 1], E[:, :, 2]
+def right_handed(basis: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) orthonormal right-handed bases from bases whose first two columns are [u3 (max), u2 (mid)]:
+    columns [u3, u2, u3 x u2]; the third column (the normal, up to sign) is recomputed."""
+    B = np.asarray(basis, dtype=float).reshape(-1, 3, 3)
+    u3, u2 = B[:, :, 0], B[:, :, 1]
     u3 = u3 / np.linalg.norm(u3, axis=1, keepdims=True)
     u2 = u2 - np.sum(u2 * u3, axis=1, keepdims=True) * u3  # re-orthogonalise round-off
     u2 = u2 / np.linalg.norm(u2, axis=1, keepdims=True)
     return np.stack([u3, u2, np.cross(u3, u2)], axis=2)
 
 
-def plane_orientations(evecs: np.ndarray) -> np.ndarray:
-    """(K, 4) quaternions (x, y, z, w) of `plane_bases(evecs)`."""
-    B = plane_bases(evecs)
+def plane_bases(evecs: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) right-handed marker bases from eigenvectors in columns for ascending eigenvalues [u1, u2, u3]."""
+    E = np.asarray(evecs, dtype=float).reshape(-1, 3, 3)
+    return right_handed(E[:, :, ::-1])
+
+
+def orientations(bases: np.ndarray) -> np.ndarray:
+    """(K, 4) quaternions (x, y, z, w) of right-handed rotation matrices."""
+    B = np.asarray(bases, dtype=float).reshape(-1, 3, 3)
     out = np.empty((B.shape[0], 4))
     for i in range(B.shape[0]):  # one call per plane (not per point), O(planes) at <= planes_rate Hz
         out[i] = so3.quat_from_matrix(np.ascontiguousarray(B[i]))
     return out
+
+
+def plane_orientations(evecs: np.ndarray) -> np.ndarray:
+    """(K, 4) quaternions (x, y, z, w) of `plane_bases(evecs)`."""
+    return orientations(plane_bases(evecs))
 
 
 def plane_scales(evals: np.ndarray, min_thickness: float = MIN_THICKNESS) -> np.ndarray:
@@ -78,6 +87,13 @@ def plane_scales(evals: np.ndarray, min_thickness: float = MIN_THICKNESS) -> np.
     lam = np.clip(np.asarray(evals, dtype=float).reshape(-1, 3), 0.0, None)
     s = np.sqrt(lam)
     return np.stack([3.0 * s[:, 2], 3.0 * s[:, 1], np.maximum(2.0 * s[:, 0], min_thickness)], axis=1)
+
+
+def extent_scales(extents: np.ndarray, min_thickness: float = MIN_THICKNESS) -> np.ndarray:
+    """(K, 3) cylinder scale from extents (3 sqrt(l3), 3 sqrt(l2), 3 sqrt(l1)) along the basis columns:
+    the thickness is 2 sqrt(l1) (the reference's), at least `min_thickness`."""
+    e = np.clip(np.asarray(extents, dtype=float).reshape(-1, 3), 0.0, None)
+    return np.stack([e[:, 0], e[:, 1], np.maximum(e[:, 2] * (2.0 / 3.0), min_thickness)], axis=1)
 
 
 def _field(planes: Dict[str, np.ndarray], *names: str) -> Optional[np.ndarray]:
@@ -95,9 +111,10 @@ def marker_id(plane_id: int) -> int:
 class PlaneMarkers:
     """Turns successive `export_planes(changed_only=True)` exports into MarkerArrays of changes only.
 
-    Expected export keys (arrays over K changed planes): `id` (K,), `center` (K,3), `evals` (K,3) ascending,
-    `evecs` (K,3,3) columns, `trace_nn` (K,) (trace of the normal block of the 6x6 covariance); optional
-    `is_plane` (K,) bool, `layer` (K,) int and `removed` (R,) ids of planes that no longer exist.
+    Export keys (arrays over K changed planes, `VoxelMap.export_planes`): `id` (K,), `center` (K,3),
+    `basis` (K,3,3) columns [u3, u2, normal] with `extents` (K,3) = 3 sqrt(lambda) per column (or `evals`
+    ascending with `evecs` in columns), `trace_nn` (K,) trace of the normal block of the 6x6 covariance;
+    optional `is_plane` (K,) bool, `layer` (K,) int and `removed` (R,) ids of planes that no longer exist.
     """
 
     def __init__(self, max_layer: Optional[int] = None, frame_id: str = "camera_init"):
@@ -120,8 +137,13 @@ class PlaneMarkers:
         if n:
             ids = ids.reshape(-1).astype(np.int64)
             center = _field(planes, "center", "centers").reshape(-1, 3).astype(float)
-            evals = _field(planes, "evals", "eigenvalues").reshape(-1, 3).astype(float)
-            evecs = _field(planes, "evecs", "eigenvectors", "basis").reshape(-1, 3, 3).astype(float)
+            basis = _field(planes, "basis")
+            if basis is not None:
+                basis = basis.reshape(-1, 3, 3).astype(float)
+                size = _field(planes, "extents", "extent").reshape(-1, 3).astype(float)
+            else:
+                size = _field(planes, "evals", "eigenvalues").reshape(-1, 3).astype(float)
+                basis = _field(planes, "evecs", "eigenvectors").reshape(-1, 3, 3).astype(float)
             trace = _field(planes, "trace_nn", "normal_cov_trace", "normal_trace")
             trace = np.full(n, TRACE_SATURATION) if trace is None else trace.reshape(-1).astype(float)
             is_plane = _field(planes, "is_plane", "plane")
@@ -129,7 +151,7 @@ class PlaneMarkers:
             layer = _field(planes, "layer", "layers")
             if layer is not None and self.max_layer is not None:
                 keep &= layer.reshape(-1) <= self.max_layer
-            finite = (np.isfinite(center).all(1) & np.isfinite(evals).all(1) & np.isfinite(evecs).all((1, 2)))
+            finite = (np.isfinite(center).all(1) & np.isfinite(size).all(1) & np.isfinite(basis).all((1, 2)))
             self.counters["planes_skipped_invalid"] += int(np.count_nonzero(keep & ~finite))
             # a plane that is shown but no longer qualifies (stopped being planar, invalid) is deleted
             for i in np.flatnonzero(~(keep & finite)):
@@ -142,8 +164,12 @@ class PlaneMarkers:
         markers = []
         if n and keep.any():
             sel = np.flatnonzero(keep)
-            quats = plane_orientations(evecs[sel])
-            scales = plane_scales(evals[sel])
+            if "basis" in planes:
+                quats = orientations(right_handed(basis[sel]))
+                scales = extent_scales(size[sel])
+            else:
+                quats = plane_orientations(basis[sel])
+                scales = plane_scales(size[sel])
             colors = plane_colors(trace[sel])
             for j, i in enumerate(sel):
                 m = Marker()

@@ -190,15 +190,20 @@ class OdomNode(Node):
             f"voxel {cfg.mapping.voxel_size} m, queue {pub.scan_queue_size} scans")
 
     # ------------------------------------------------------------------ callbacks: convert and buffer only
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[key] += n
+            self._lock.notify_all()
+
     def _on_cloud(self, msg) -> None:
-        self.counters["clouds_received"] += 1
+        self._count("clouds_received")
         try:
             from loglio2_ros.io.pointcloud import pointcloud2_to_scan
 
             scan = pointcloud2_to_scan(msg, time_offset=self.config.common.lidar_time_offset,
                                        lidar_type=self.config.preprocess.lidar_type)
         except Exception as e:  # noqa: BLE001 - bad input must never kill the node
-            self.counters["cloud_errors"] += 1
+            self._count("cloud_errors")
             self.get_logger().warning(f"PointCloud2 rejected ({type(e).__name__}: {e}); "
                                       f"{self.counters['cloud_errors']} so far",
                                       throttle_duration_sec=ERROR_LOG_PERIOD_S)
@@ -218,7 +223,7 @@ class OdomNode(Node):
         try:
             sample = conv.imu_sample(msg)
         except Exception as e:  # noqa: BLE001
-            self.counters["imu_errors"] += 1
+            self._count("imu_errors")
             self.get_logger().warning(f"Imu rejected ({type(e).__name__}: {e})",
                                       throttle_duration_sec=ERROR_LOG_PERIOD_S)
             return
@@ -247,7 +252,7 @@ class OdomNode(Node):
                 try:
                     self.pipeline.add_imu(t, g, a)
                 except Exception as e:  # noqa: BLE001
-                    self.counters["imu_errors"] += 1
+                    self._count("imu_errors")
                     self.get_logger().warning(f"IMU sample failed ({type(e).__name__}: {e})",
                                               throttle_duration_sec=ERROR_LOG_PERIOD_S)
             if scan is not None:
@@ -269,7 +274,7 @@ class OdomNode(Node):
             self._consecutive_errors = 0
             return list(out or [])
         except Exception as e:  # noqa: BLE001 - the pipeline's own guard covers numeric faults; this is the last line
-            self.counters["processing_errors"] += 1
+            self._count("processing_errors")
             self._consecutive_errors += 1
             self.get_logger().error(f"scan processing failed ({type(e).__name__}: {e}); "
                                     f"{self.counters['processing_errors']} so far",
@@ -280,7 +285,7 @@ class OdomNode(Node):
                 try:
                     self.pipeline.reset("three scans in a row failed")
                 except Exception:  # noqa: BLE001
-                    self.counters["processing_errors"] += 1
+                    self._count("processing_errors")
             return []
 
     # ------------------------------------------------------------------ publishing
@@ -301,7 +306,7 @@ class OdomNode(Node):
         try:
             fn(*args)
         except Exception as e:  # noqa: BLE001 - e.g. publishing while the context shuts down
-            self.counters["publish_errors"] += 1
+            self._count("publish_errors")
             self.get_logger().warning(f"publishing failed ({type(e).__name__}: {e})",
                                       throttle_duration_sec=ERROR_LOG_PERIOD_S)
 
@@ -320,7 +325,7 @@ class OdomNode(Node):
                 self.pub_cloud.publish(conv.cloud_msg(pts, res.stamp, self.odom_frame))
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(conv.transform_stamped(res, self.odom_frame, self.body_frame))
-        self.counters["results_published"] += 1
+        self._count("results_published")
 
     def _publish_planes(self, t: float) -> None:
         if t - self._last_planes_t < 1.0 / self.config.publish.planes_rate:
@@ -332,7 +337,7 @@ class OdomNode(Node):
         msg = self.plane_markers.build(planes, t)
         if msg is not None:
             self.pub_planes.publish(msg)
-            self.counters["planes_published"] += 1
+            self._count("planes_published")
 
     # ------------------------------------------------------------------ control (thread-safe)
     def request_flush(self) -> threading.Event:
@@ -343,11 +348,17 @@ class OdomNode(Node):
             self._lock.notify_all()
         return self._flush_done
 
-    def wait_consumed(self, n_scans: int, timeout: float) -> bool:
-        """Block until the worker has consumed `n_scans` scans (processed, or held by the pipeline)."""
+    def handled(self) -> int:
+        """Clouds the node is done with: handed to the pipeline (processed or buffered by it), dropped from
+        the queue, or rejected at conversion."""
+        c = self.counters
+        return c["scans_consumed"] + c["scans_dropped_queue"] + c["cloud_errors"]
+
+    def wait_handled(self, n_scans: int, timeout: float) -> bool:
+        """Block until `handled()` reaches `n_scans` (False on timeout)."""
         deadline = time.monotonic() + timeout
         with self._lock:
-            while self.counters["scans_consumed"] + self.counters["scans_dropped_queue"] < n_scans:
+            while self.handled() < n_scans:
                 left = deadline - time.monotonic()
                 if left <= 0 or self._stop:
                     return False
@@ -384,6 +395,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     args = list(sys.argv if argv is None else argv)
+    if argv is not None and (not args or args[0].startswith("-")):
+        args.insert(0, "odom_node")  # rcl expects the program name first
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(name)s: %(message)s")
     rclpy.init(args=args)
     node = None
@@ -406,12 +419,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.get_logger().info("shutting down")
+        logging.getLogger(NODE_NAME).info("shutting down")  # the context may be gone: no rosout
+        pkg_log.removeHandler(handler)
+        pkg_log.propagate = True
         node.stop()
         executor.shutdown(timeout_sec=0.5)
         node.destroy_node()
-        pkg_log.removeHandler(handler)
-        pkg_log.propagate = True
         rclpy.try_shutdown()
     return 0
 
