@@ -1,0 +1,310 @@
+"""Iterated error-state Kalman filter on the manifold (paper §VI-B, eqs. (21)-(23); FAST-LIO2 / IKFoM form).
+
+State, eq. (21): x = (R, p, v, b_g, b_a, g) -- IMU orientation, position and velocity in the world
+(`camera_init`), gyroscope and accelerometer biases, gravity in the world.
+
+Error state (18, fixed order, the rest of the package relies on it)::
+
+    p 0:3 | theta 3:6 | v 6:9 | b_g 9:12 | b_a 12:15 | g 15:18
+
+- Rotation uses the *right* perturbation ``R <- R Exp(dtheta)`` (dtheta in the body frame); every other
+  block is additive. ``P[0:6, 0:6]`` is therefore the pose covariance in [x y z rx ry rz] order, with the
+  rotation part expressed in the body frame (``R P_theta R^T`` gives it in world axes).
+- Gravity is carried as a plain R^3 vector (3 DoF, not S^2). Its magnitude is fixed by the initialiser;
+  it has no process noise and a small prior variance, and the lidar measurements never touch it directly,
+  so it only moves through its (small) correlations. It is not re-normalised after an update (that would
+  make the filter inconsistent).
+
+Measurement convention (for the pipeline that builds ``measure_fn``), for a point j with body-frame
+coordinates p_b, world point p_w = R p_b + p, and a plane (unit normal n, point q on it)::
+
+    h_j(x)  = n^T p_w - n^T q                      signed point-to-plane distance, eq. (22)
+    z_j     = -h_j(x)                              residual passed to the filter
+    H_j     = d h_j(x [+] delta) / d[delta_p, delta_theta]
+            = [ n^T ,  ([p_b]x R^T n)^T ]          (1 x 6), see `point_to_plane_jacobian`
+    r_inv_j = 1 / sigma_j^2                        inverse variance of h_j, eq. (23)
+
+so that h_j(x [+] delta) ~= -z_j + H_j delta and the update solves H delta ~= z.
+"""
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from loglio2_ros.core import so3
+
+log = logging.getLogger(__name__)
+
+DIM = 18
+GRAVITY = 9.81
+P_SL = slice(0, 3)
+THETA_SL = slice(3, 6)
+V_SL = slice(6, 9)
+BG_SL = slice(9, 12)
+BA_SL = slice(12, 15)
+G_SL = slice(15, 18)
+
+
+def _vec3(x, name):
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"State.{name} must have 3 entries, got shape {np.shape(x)}")
+    return a.copy()
+
+
+@dataclass
+class State:
+    """Filter state of eq. (21). Arrays are float64; `R` is a 3x3 rotation (world <- body/IMU)."""
+
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    p: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bg: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ba: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    g: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY]))
+
+    def __post_init__(self):
+        R = np.asarray(self.R, dtype=np.float64)
+        if R.shape != (3, 3):
+            raise ValueError(f"State.R must be 3x3, got shape {R.shape}")
+        self.R = R.copy()
+        for name in ("p", "v", "bg", "ba", "g"):
+            setattr(self, name, _vec3(getattr(self, name), name))
+
+    def copy(self) -> "State":
+        return State(self.R, self.p, self.v, self.bg, self.ba, self.g)
+
+    def boxplus(self, dx) -> "State":
+        """x [+] dx with the error order p, theta, v, b_g, b_a, g (right perturbation on R)."""
+        dx = np.asarray(dx, dtype=np.float64)
+        if dx.shape != (DIM,):
+            raise ValueError(f"boxplus needs an ({DIM},) error vector, got {dx.shape}")
+        return State(self.R @ so3.exp(np.ascontiguousarray(dx[THETA_SL])), self.p + dx[P_SL],
+                     self.v + dx[V_SL], self.bg + dx[BG_SL], self.ba + dx[BA_SL], self.g + dx[G_SL])
+
+    def boxminus(self, other: "State") -> np.ndarray:
+        """self [-] other: the error dx with other [+] dx == self."""
+        dx = np.empty(DIM)
+        dx[P_SL] = self.p - other.p
+        dx[THETA_SL] = so3.log(np.ascontiguousarray(other.R.T @ self.R))
+        dx[V_SL] = self.v - other.v
+        dx[BG_SL] = self.bg - other.bg
+        dx[BA_SL] = self.ba - other.ba
+        dx[G_SL] = self.g - other.g
+        return dx
+
+    def is_finite(self) -> bool:
+        return all(np.isfinite(a).all() for a in (self.R, self.p, self.v, self.bg, self.ba, self.g))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# point-to-plane measurement helpers (the pipeline builds measure_fn from these)
+
+@njit(cache=True, nogil=True)
+def _p2p_jacobian_nb(R, points_body, normals):
+    m = points_body.shape[0]
+    H = np.empty((m, 6))
+    for j in range(m):
+        n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
+        # u = R^T n
+        u0 = R[0, 0] * n0 + R[1, 0] * n1 + R[2, 0] * n2
+        u1 = R[0, 1] * n0 + R[1, 1] * n1 + R[2, 1] * n2
+        u2 = R[0, 2] * n0 + R[1, 2] * n1 + R[2, 2] * n2
+        b0, b1, b2 = points_body[j, 0], points_body[j, 1], points_body[j, 2]
+        H[j, 0] = n0
+        H[j, 1] = n1
+        H[j, 2] = n2
+        # [p_b]x R^T n = p_b x u
+        H[j, 3] = b1 * u2 - b2 * u1
+        H[j, 4] = b2 * u0 - b0 * u2
+        H[j, 5] = b0 * u1 - b1 * u0
+    return H
+
+
+@njit(cache=True, nogil=True)
+def _p2p_residual_nb(R, p, points_body, normals, centers):
+    m = points_body.shape[0]
+    z = np.empty(m)
+    for j in range(m):
+        s = 0.0
+        for r in range(3):
+            pw = R[r, 0] * points_body[j, 0] + R[r, 1] * points_body[j, 1] + R[r, 2] * points_body[j, 2] + p[r]
+            s += normals[j, r] * (pw - centers[j, r])
+        z[j] = -s
+    return z
+
+
+def _f64c(a, shape_tail, name):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
+        raise ValueError(f"{name} must have shape (m, {', '.join(map(str, shape_tail))}), got {a.shape}")
+    return a
+
+
+def point_to_plane_jacobian(R, p, points_body, normals) -> np.ndarray:
+    """H (m, 6) = d(n^T p_w)/d[delta_p, delta_theta] with p_w = R p_b + p and R <- R Exp(delta_theta).
+
+    Rows are [n^T, ([p_b]x R^T n)^T]. `p` does not enter H (kept in the signature for symmetry with the
+    residual). Pair it with z = -(n^T p_w - n^T q), see the module docstring.
+    """
+    R = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
+    return _p2p_jacobian_nb(R, _f64c(points_body, (3,), "points_body"), _f64c(normals, (3,), "normals"))
+
+
+def point_to_plane_residual(R, p, points_body, normals, centers) -> np.ndarray:
+    """z (m,) = -(n^T (R p_b + p) - n^T q): the residual of eq. (22) with the sign the filter expects."""
+    R = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
+    p = np.ascontiguousarray(p, dtype=np.float64).reshape(3)
+    return _p2p_residual_nb(R, p, _f64c(points_body, (3,), "points_body"), _f64c(normals, (3,), "normals"),
+                            _f64c(centers, (3,), "centers"))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# iterated update
+
+def _checked_measurement(out, state_dim6=6):
+    try:
+        H, z, r_inv = out
+    except (TypeError, ValueError):
+        raise TypeError("measure_fn must return (H (m,6), z (m,), r_inv (m,))") from None
+    H = np.asarray(H, dtype=np.float64).reshape(-1, state_dim6) if np.size(H) else np.empty((0, 6))
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    r_inv = np.asarray(r_inv, dtype=np.float64).reshape(-1)
+    if not (H.shape[0] == z.shape[0] == r_inv.shape[0]):
+        raise ValueError(f"measure_fn returned inconsistent sizes: H {H.shape}, z {z.shape}, r_inv {r_inv.shape}")
+    ok = np.isfinite(z) & np.isfinite(r_inv) & (r_inv > 0) & np.isfinite(H).all(axis=1)
+    n_bad = int(z.shape[0] - np.count_nonzero(ok))
+    if n_bad:
+        H, z, r_inv = H[ok], z[ok], r_inv[ok]
+    return H, z, r_inv, n_bad
+
+
+def _eigs(A):
+    return {"full": np.linalg.eigvalsh(A), "pos": np.linalg.eigvalsh(A[:3, :3]),
+            "rot": np.linalg.eigvalsh(A[3:6, 3:6])}
+
+
+def _is_degenerate(eigs, ratio):
+    e = eigs
+    return bool(e[0] <= ratio * max(e[-1], 1e-300))
+
+
+def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, eps: float = 1e-3,
+                    min_effective: int = 5, degenerate_ratio: float = 1e-2):
+    """IKFoM/FAST-LIO2 iterated update (MAP of eq. (23)); returns (state, P, info).
+
+    Each iteration calls ``measure_fn(x) -> (H (m,6) over [p, theta], z (m,), r_inv (m,))`` at the current
+    iterate (re-association belongs inside it), then with dx = x [-] x_prop and J = diag(I, J_r(dx_theta), I..)
+    (the prior expressed in the tangent space of the iterate, P_J = J P J^T)::
+
+        K     = (H^T R^-1 H + P_J^-1)^-1 H^T R^-1
+        delta = K z + (K H - I) J dx,        x <- x [+] delta
+
+    H touches only [p, theta], so everything is done with the 6x6 A = H^T R^-1 H (no m x m, no P^-1):
+    K H = P_J[:, :6] (I + A P_J[:6,:6])^-1 A. Converged when every |delta_i| < eps. Final covariance
+    P = T (I - K H) P_J T^T with T = diag(I, J_r(delta_theta), I..) moving it to the tangent at the returned
+    state. Rows with non-finite H/z/r_inv or r_inv <= 0 are dropped (info['n_invalid']).
+
+    info: iterations, converged, effective (m of the last used linearisation), skipped, n_invalid,
+    hessian_eigs {'full': 6, 'pos': 3, 'rot': 3} (ascending eigenvalues of A and of its position / rotation
+    blocks), degenerate (smallest position eigenvalue <= degenerate_ratio * largest), degenerate_rot (same
+    test on the rotation block), delta_norm (last |delta|).
+
+    Fewer than `min_effective` rows at the first iteration: nothing is changed (copies of state and P are
+    returned, info['skipped'] = True, info['degenerate'] = True). If the rows fall below `min_effective`
+    at a later iteration, the iteration stops and the last valid linearisation is used.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape != (DIM, DIM):
+        raise ValueError(f"P must be {DIM}x{DIM}, got {P.shape}")
+    if max_iter < 1:
+        raise ValueError("max_iter must be >= 1")
+    x_prop = state
+    x = state.copy()
+    info = {"iterations": 0, "converged": False, "effective": 0, "skipped": False, "n_invalid": 0,
+            "hessian_eigs": {"full": np.zeros(6), "pos": np.zeros(3), "rot": np.zeros(3)},
+            "degenerate": True, "degenerate_rot": True, "delta_norm": 0.0}
+    last = None
+    I6 = np.eye(6)
+    for it in range(max_iter):
+        H, z, r_inv, n_bad = _checked_measurement(measure_fn(x))
+        info["n_invalid"] += n_bad
+        m = z.shape[0]
+        if m < min_effective:
+            if last is None:
+                info["effective"] = m
+                info["skipped"] = True
+                log.debug("no effective points (%d < %d): update skipped", m, min_effective)
+                return state.copy(), P.copy(), info
+            log.debug("effective points fell to %d at iteration %d: keeping the previous linearisation", m, it)
+            break
+        dx = x.boxminus(x_prop)
+        Jinv = np.eye(DIM)
+        Jinv[THETA_SL, THETA_SL] = so3.right_jacobian(np.ascontiguousarray(dx[THETA_SL]))
+        P_J = Jinv @ P @ Jinv.T
+        mu = Jinv @ dx  # == dx on every block (J_r(v) v = v); kept explicit for the form of the equation
+        A = H.T @ (r_inv[:, None] * H)
+        b = H.T @ (r_inv * z)
+        Pc = P_J[:, :6]
+        S = I6 + A @ Pc[:6, :]
+        WA = np.linalg.solve(S, A)  # (I + A P11)^-1 A  (symmetric)
+        Wb = np.linalg.solve(S, b)
+        KH6 = Pc @ WA  # K H = [KH6, 0]
+        delta = Pc @ Wb + KH6 @ mu[:6] - mu
+        if not np.isfinite(delta).all():
+            log.warning("iEKF update produced a non-finite increment: update skipped, state kept")
+            info.update(skipped=True, effective=m)
+            return state.copy(), P.copy(), info
+        x = x.boxplus(delta)
+        last = (P_J, Pc, WA, A, delta, m)
+        info["iterations"] = it + 1
+        if np.all(np.abs(delta) < eps):
+            info["converged"] = True
+            break
+    P_J, Pc, WA, A, delta, m = last
+    P_post = P_J - Pc @ WA @ Pc.T  # (I - K H) P_J
+    T = np.eye(DIM)
+    T[THETA_SL, THETA_SL] = so3.right_jacobian(np.ascontiguousarray(delta[THETA_SL]))
+    P_post = T @ P_post @ T.T
+    P_post = 0.5 * (P_post + P_post.T)
+    x.R = so3.project_to_so3(x.R)
+    eigs = _eigs(A)
+    info.update(effective=m, hessian_eigs=eigs, degenerate=_is_degenerate(eigs["pos"], degenerate_ratio),
+                degenerate_rot=_is_degenerate(eigs["rot"], degenerate_ratio),
+                delta_norm=float(np.linalg.norm(delta)))
+    return x, P_post, info
+
+
+# ---------------------------------------------------------------------------------------------------------
+
+def implausibility(state: State, max_velocity: float = 50.0, max_acc_bias: float = 2.0,
+                   max_gyro_bias: float = 0.5, gravity_tolerance: float = 1.0, P=None):
+    """Why a state is physically implausible (a short string), or None when it is fine."""
+    if not state.is_finite():
+        return "non-finite state"
+    if P is not None and not np.isfinite(P).all():
+        return "non-finite covariance"
+    if abs(np.linalg.det(state.R) - 1.0) > 1e-3:
+        return "R is not a rotation"
+    sp = float(np.linalg.norm(state.v))
+    if sp > max_velocity:
+        return f"|v| = {sp:.1f} m/s > {max_velocity:g}"
+    ba = float(np.linalg.norm(state.ba))
+    if ba > max_acc_bias:
+        return f"|b_a| = {ba:.2f} m/s^2 > {max_acc_bias:g}"
+    bg = float(np.linalg.norm(state.bg))
+    if bg > max_gyro_bias:
+        return f"|b_g| = {bg:.3f} rad/s > {max_gyro_bias:g}"
+    gn = float(np.linalg.norm(state.g))
+    if abs(gn - GRAVITY) > gravity_tolerance:
+        return f"|g| = {gn:.2f} m/s^2 is more than {gravity_tolerance:g} from {GRAVITY}"
+    return None
+
+
+def state_is_plausible(state: State, max_velocity: float = 50.0, max_acc_bias: float = 2.0,
+                       max_gyro_bias: float = 0.5, gravity_tolerance: float = 1.0, P=None) -> bool:
+    """Divergence guard: finite, |v| <= max_velocity (m/s), |b_a| <= max_acc_bias (m/s^2),
+    |b_g| <= max_gyro_bias (rad/s), | |g| - 9.81 | <= gravity_tolerance, P finite when given.
+    `implausibility` gives the reason for the log line."""
+    return implausibility(state, max_velocity, max_acc_bias, max_gyro_bias, gravity_tolerance, P) is None

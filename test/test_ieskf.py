@@ -1,0 +1,247 @@
+"""iEKF update against closed forms: dense Kalman/MAP step, a nonlinear least-squares MAP, finite differences."""
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from loglio2_ros.core import ieskf, so3
+from loglio2_ros.core.ieskf import State
+
+
+def _planes_scene(rng, n_per=120, planes=None):
+    """World points on known planes -> (points_world, normals, centers)."""
+    if planes is None:
+        planes = [(np.array([1.0, 0, 0]), np.array([6.0, 0, 0])),
+                  (np.array([0, 1.0, 0]), np.array([0, -5.0, 0])),
+                  (np.array([0, 0, 1.0]), np.array([0, 0, -1.5]))]
+    pw, nn, qq = [], [], []
+    for n, q in planes:
+        # two in-plane directions
+        a = np.cross(n, [0.3, 0.5, 0.8])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        u = rng.uniform(-8, 8, (n_per, 2))
+        pw.append(q + u[:, :1] * a + u[:, 1:] * b)
+        nn.append(np.tile(n, (n_per, 1)))
+        qq.append(np.tile(q, (n_per, 1)))
+    return np.vstack(pw), np.vstack(nn), np.vstack(qq)
+
+
+def _truth_and_prior(rng):
+    true = State(so3.exp(np.array([0.05, -0.03, 0.8])), np.array([1.0, 2.0, 0.3]), np.array([3.0, 0.1, 0.0]),
+                 np.array([0.01, 0.0, -0.01]), np.array([0.02, 0.05, 0.0]), np.array([0.0, 0.0, -9.81]))
+    err = np.zeros(18)
+    err[0:3] = [0.3, -0.2, 0.1]
+    err[3:6] = np.radians([2.0, -1.5, 3.0])
+    err[6:] = 0.01 * rng.normal(size=12)
+    prior = true.boxplus(err)
+    A = rng.normal(size=(18, 18))
+    P = 1e-3 * (A @ A.T) / 18 + np.diag(np.r_[np.full(3, 0.1), np.full(3, 0.01), np.full(12, 0.01)])
+    return true, prior, P
+
+
+def _measure(points_body, normals, centers, sigma=0.02):
+    def fn(x):
+        H = ieskf.point_to_plane_jacobian(x.R, x.p, points_body, normals)
+        z = ieskf.point_to_plane_residual(x.R, x.p, points_body, normals, centers)
+        return H, z, np.full(z.shape[0], 1.0 / sigma ** 2)
+    return fn
+
+
+def _scene(rng, **kw):
+    true, prior, P = _truth_and_prior(rng)
+    pw, nn, qq = _planes_scene(rng, **kw)
+    pb = (pw - true.p) @ true.R  # R^T (p_w - p)
+    return true, prior, P, pb, nn, qq
+
+
+def test_point_to_plane_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    R, p = so3.exp(rng.normal(size=3)), rng.normal(size=3)
+    pb = rng.normal(size=(7, 3)) * 10
+    n = rng.normal(size=(7, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    q = rng.normal(size=(7, 3))
+    H = ieskf.point_to_plane_jacobian(R, p, pb, n)
+    x = State(R, p)
+
+    def h(dx6):
+        d = np.zeros(18)
+        d[:6] = dx6
+        y = x.boxplus(d)
+        return np.sum(n * ((pb @ y.R.T + y.p) - q), axis=1)  # n^T p_w - n^T q
+
+    eps = 1e-6
+    H_num = np.stack([(h(e) - h(-e)) / (2 * eps) for e in np.eye(6) * eps], axis=1)
+    assert np.abs(H - H_num).max() < 1e-6
+    np.testing.assert_allclose(ieskf.point_to_plane_residual(R, p, pb, n, q), -h(np.zeros(6)), atol=1e-12)
+
+
+def test_converges_to_true_pose_on_three_planes():
+    rng = np.random.default_rng(2)
+    true, prior, P, pb, nn, qq = _scene(rng)
+    x, P_post, info = ieskf.iterated_update(prior, P, _measure(pb, nn, qq), max_iter=10, eps=1e-9)
+    assert info["converged"] and not info["skipped"] and not info["degenerate"]
+    assert info["effective"] == pb.shape[0]
+    assert np.linalg.norm(x.p - true.p) < 1e-4
+    assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 1e-3
+    assert np.linalg.norm(prior.p - true.p) > 0.3  # it did move
+    assert np.all(np.linalg.eigvalsh(P_post) > 0)
+    assert np.all(np.diag(P_post)[:6] < 0.05 * np.diag(P)[:6])
+
+
+def _dense_step(x, x_prop, P, H6, z, r_inv):
+    """Textbook iEKF step with the full m x 18 H and explicit inverses (no structure exploited)."""
+    dx = x.boxminus(x_prop)
+    J = np.eye(18)
+    J[3:6, 3:6] = so3.right_jacobian(dx[3:6])
+    PJ = J @ P @ J.T
+    H = np.zeros((H6.shape[0], 18))
+    H[:, :6] = H6
+    Rinv = np.diag(r_inv)
+    K = np.linalg.inv(H.T @ Rinv @ H + np.linalg.inv(PJ)) @ H.T @ Rinv
+    delta = K @ z + (K @ H - np.eye(18)) @ J @ dx
+    T = np.eye(18)
+    T[3:6, 3:6] = so3.right_jacobian(delta[3:6])
+    return x.boxplus(delta), T @ (np.eye(18) - K @ H) @ PJ @ T.T
+
+
+def test_update_equals_dense_kalman_map_step():
+    rng = np.random.default_rng(3)
+    true, prior, P, pb, nn, qq = _scene(rng, n_per=40)
+    fn = _measure(pb, nn, qq)
+    # one iteration from the prior
+    x1, P1, info = ieskf.iterated_update(prior, P, fn, max_iter=1)
+    xd, Pd = _dense_step(prior, prior, P, *fn(prior))
+    assert np.abs(x1.boxminus(xd)).max() < 1e-8
+    assert np.abs(P1 - Pd).max() < 1e-8 * np.abs(Pd).max()
+    # two iterations: the second linearises away from the prior (dx != 0, J != I)
+    x2, P2, _ = ieskf.iterated_update(prior, P, fn, max_iter=2, eps=0.0)
+    xd2, Pd2 = _dense_step(xd, prior, P, *fn(xd))
+    assert np.abs(x2.boxminus(xd2)).max() < 1e-8
+    assert np.abs(P2 - Pd2).max() < 1e-8 * np.abs(Pd2).max()
+
+
+def test_converged_update_is_the_map_of_eq_23():
+    """Fixed point of the iteration == minimiser of |x [-] x_prop|^2_P + sum r_inv h(x)^2 (nonlinear)."""
+    rng = np.random.default_rng(4)
+    true, prior, P, pb, nn, qq = _scene(rng, n_per=30)
+    sigma = 0.5  # weak measurements so that the prior matters
+    fn = _measure(pb, nn, qq, sigma=sigma)
+    x, P_post, info = ieskf.iterated_update(prior, P, fn, max_iter=60, eps=1e-13)
+    assert info["converged"]
+    L_inv = np.linalg.inv(np.linalg.cholesky(P))
+
+    def res(xi):
+        y = prior.boxplus(xi)
+        h = -ieskf.point_to_plane_residual(y.R, y.p, pb, nn, qq)
+        return np.r_[L_inv @ xi, h / sigma]
+
+    sol = least_squares(res, np.zeros(18), xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
+    x_map = prior.boxplus(sol.x)
+    assert np.abs(x.boxminus(x_map)).max() < 1e-8
+    assert np.abs(x.boxminus(true)[:3]).max() > 1e-3  # the prior really pulls (not just the truth)
+    # posterior covariance = inverse Gauss-Newton Hessian at the MAP, in the tangent space of x
+    xi = x.boxminus(prior)
+    Jxi = np.eye(18)
+    Jxi[3:6, 3:6] = so3.right_jacobian_inv(xi[3:6])
+    H = np.zeros((pb.shape[0], 18))
+    H[:, :6] = fn(x)[0]
+    info_mat = Jxi.T @ np.linalg.inv(P) @ Jxi + H.T @ H / sigma ** 2
+    P_gn = np.linalg.inv(info_mat)
+    assert np.abs(P_post - P_gn).max() < 1e-8 * np.abs(P_gn).max()
+
+
+def test_no_effective_points_leaves_state_and_P_untouched():
+    rng = np.random.default_rng(5)
+    true, prior, P, pb, nn, qq = _scene(rng)
+    calls = []
+
+    def few(x):
+        calls.append(1)
+        return _measure(pb[:3], nn[:3], qq[:3])(x)
+
+    x, P2, info = ieskf.iterated_update(prior, P, few, min_effective=5)
+    assert info["skipped"] and info["effective"] == 3 and info["iterations"] == 0
+    assert x is not prior and P2 is not P
+    for name in ("R", "p", "v", "bg", "ba", "g"):
+        assert np.array_equal(getattr(x, name), getattr(prior, name))
+    assert np.array_equal(P2, P) and len(calls) == 1
+
+
+def test_points_vanishing_mid_iteration_keep_last_linearisation():
+    rng = np.random.default_rng(6)
+    true, prior, P, pb, nn, qq = _scene(rng)
+    full = _measure(pb, nn, qq)
+    n = [0]
+
+    def fading(x):
+        n[0] += 1
+        return full(x) if n[0] == 1 else (np.empty((0, 6)), np.empty(0), np.empty(0))
+
+    x, P2, info = ieskf.iterated_update(prior, P, fading, max_iter=4, eps=1e-12)
+    x1, P1, _ = ieskf.iterated_update(prior, P, full, max_iter=1)
+    assert info["iterations"] == 1 and not info["skipped"]
+    assert np.abs(x.boxminus(x1)).max() < 1e-14 and np.abs(P2 - P1).max() < 1e-14
+
+
+def test_invalid_rows_are_dropped_and_counted():
+    rng = np.random.default_rng(7)
+    true, prior, P, pb, nn, qq = _scene(rng, n_per=30)
+    fn = _measure(pb, nn, qq)
+
+    def dirty(x):
+        H, z, r = fn(x)
+        H, z, r = H.copy(), z.copy(), r.copy()
+        z[0] = np.nan
+        r[1] = 0.0
+        H[2, 4] = np.inf
+        return H, z, r
+
+    def clean(x):
+        H, z, r = fn(x)
+        return H[3:], z[3:], r[3:]
+
+    xa, Pa, ia = ieskf.iterated_update(prior, P, dirty, max_iter=3)
+    xb, Pb, _ = ieskf.iterated_update(prior, P, clean, max_iter=3)
+    assert ia["n_invalid"] == 3 * ia["iterations"] and ia["effective"] == pb.shape[0] - 3
+    assert np.abs(xa.boxminus(xb)).max() < 1e-12 and np.abs(Pa - Pb).max() < 1e-12
+
+
+def test_single_ground_plane_is_degenerate_with_large_xy_variance():
+    rng = np.random.default_rng(8)
+    true, prior, _, _, _, _ = _scene(rng)
+    P = np.diag(np.r_[np.full(3, 0.04), np.full(3, 0.01), np.full(12, 0.01)])
+    pw, nn, qq = _planes_scene(rng, n_per=400, planes=[(np.array([0, 0, 1.0]), np.array([0, 0, -1.5]))])
+    pb = (pw - true.p) @ true.R
+    x, P_post, info = ieskf.iterated_update(prior, P, _measure(pb, nn, qq), max_iter=5)
+    assert info["degenerate"] and info["degenerate_rot"]
+    e = info["hessian_eigs"]["pos"]
+    assert e[0] < 1e-6 * e[-1] and e.shape == (3,) and info["hessian_eigs"]["full"].shape == (6,)
+    assert P_post[0, 0] > 0.99 * P[0, 0] and P_post[1, 1] > 0.99 * P[1, 1]  # x, y unobserved
+    assert P_post[2, 2] < 1e-3 * P[2, 2]  # z observed
+    assert abs(x.p[2] - true.p[2]) < 1e-3
+    # the same filter with three planes is not degenerate
+    true3, prior3, P3, pb3, nn3, qq3 = _scene(rng)
+    _, _, info3 = ieskf.iterated_update(prior3, P3, _measure(pb3, nn3, qq3))
+    assert not info3["degenerate"] and not info3["degenerate_rot"]
+
+
+def test_state_boxplus_boxminus_roundtrip():
+    rng = np.random.default_rng(9)
+    x = State(so3.exp(rng.normal(size=3)), *rng.normal(size=(5, 3)))
+    d = rng.normal(size=18) * 0.3
+    np.testing.assert_allclose(x.boxplus(d).boxminus(x), d, atol=1e-12)
+    with pytest.raises(ValueError):
+        State(R=np.eye(2))
+
+
+def test_state_plausibility_guard():
+    ok = State()
+    assert ieskf.state_is_plausible(ok)
+    bad = [State(v=[60.0, 0, 0]), State(ba=[0, 2.5, 0]), State(bg=[0, 0, 0.6]), State(p=[np.nan, 0, 0]),
+           State(g=[0, 0, -5.0])]
+    for s in bad:
+        assert not ieskf.state_is_plausible(s)
+        assert isinstance(ieskf.implausibility(s), str)
+    assert ieskf.state_is_plausible(State(v=[60.0, 0, 0]), max_velocity=100.0)
+    assert not ieskf.state_is_plausible(ok, P=np.full((18, 18), np.nan))
