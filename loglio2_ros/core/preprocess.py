@@ -101,21 +101,6 @@ def rings_from_elevation(points, n_rings, min_gap_frac=0.15):
     return out
 
 
-def _decimate_mask(group, k):
-    """Keep every k-th point of each group (ring), in the order the points appear in the cloud."""
-    n = group.shape[0]
-    if k <= 1 or n == 0:
-        return np.ones(n, dtype=bool)
-    order = np.argsort(group, kind="stable")
-    g = group[order]
-    starts = np.r_[0, np.nonzero(np.diff(g))[0] + 1]
-    first = np.repeat(starts, np.diff(np.r_[starts, n]))
-    rank = np.arange(n) - first
-    keep = np.empty(n, dtype=bool)
-    keep[order] = (rank % k) == 0
-    return keep
-
-
 def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_normals=True,
                max_range=math.inf, fals_window=3, fals_median=5) -> PreprocessedScan:
     """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
@@ -153,65 +138,101 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     ring_ = _field(scan.ring, "ring", np.int64)
     inten = _field(scan.intensity, "intensity", np.float32)
 
-    finite = np.all(np.isfinite(pts), axis=1)
-    if time_ is not None:
-        finite &= np.isfinite(time_)
-    counters["nan_points"] = int(n - np.count_nonzero(finite))
-    idx = np.nonzero(finite)[0]
-    p = pts[idx]
-
     if ring_ is None:
-        ring = rings_from_elevation(p, n_rings)
+        ring = rings_from_elevation(pts, n_rings)
         counters["derived_rings"] = 1
         _warn_once("derived_rings", "cloud has no ring field: rings derived from elevation angles")
     else:
-        ring = ring_[idx].copy()
-    bad_ring = (ring < 0) | (ring >= n_rings)
-    counters["bad_ring_points"] = int(np.count_nonzero(bad_ring))
+        ring = ring_.copy()
+    has_time = time_ is not None
+    keep = np.empty(n, dtype=np.bool_)
+    max2 = float(max_range) ** 2 if math.isfinite(float(max_range)) else math.inf
+    # one pass: non-finite -> ring -1; bad ring -> ring -1; blind / far; every k-th per ring
+    (counters["nan_points"], counters["bad_ring_points"], counters["blind_points"], counters["far_points"],
+     counters["filtered_points"], tmin, tmax) = _filter_chain(
+        pts, time_ if has_time else np.zeros(0), has_time, ring, n_rings, blind * blind, max2,
+        point_filter_num, keep)
     if counters["bad_ring_points"] and ring_ is not None:
         _warn_once("bad_ring", "ring values outside [0, %d): those points get no normal", n_rings)
-    ring[bad_ring] = -1
 
-    if compute_normals and p.shape[0] > 0:
-        normals = estimate_normals(p, ring, n_rings, n_cols, window=fals_window, median=fals_median)
-    else:
-        normals = np.full((p.shape[0], 3), np.nan)
-
-    has_time = time_ is not None
+    sel = np.nonzero(keep)[0]
     if has_time:
-        t = time_[idx]
-        shift = 0.0
-        if t.size and t.min() < 0.0:
-            # header stamp at (or inside) the scan: offsets relative to the earliest point instead
-            shift = float(t.min())
-            t = t - shift
+        n_fin = n - counters["nan_points"]
+        # header stamp at (or inside) the scan: offsets relative to the earliest point instead
+        shift = float(tmin) if (n_fin > 0 and tmin < 0.0) else 0.0
         counters["stamp_shift"] = shift
-        scan_duration = float(t.max()) if t.size else 0.0
+        scan_duration = float(tmax - shift) if n_fin > 0 else 0.0
+        t = time_[sel] - shift
+        order = np.argsort(t, kind="stable")
+        sel = sel[order]
+        t = t[order]
     else:
-        t = np.zeros(p.shape[0])
         shift = 0.0
         scan_duration = 0.0
+        t = np.zeros(sel.size)
 
-    r2 = np.einsum("ij,ij->i", p, p)
-    near = r2 < blind * blind
-    far = ~near & (r2 > float(max_range) ** 2)
-    counters["blind_points"] = int(np.count_nonzero(near))
-    counters["far_points"] = int(np.count_nonzero(far))
-    sel = np.nonzero(~near & ~far)[0]
-
-    keep = _decimate_mask(ring[sel], point_filter_num)
-    counters["filtered_points"] = int(sel.size - np.count_nonzero(keep))
-    sel = sel[keep]
-
-    order = np.argsort(t[sel], kind="stable")
-    sel = sel[order]
-    out_normals = normals[sel]
-    counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(out_normals[:, 0])))
+    if compute_normals and n > counters["nan_points"]:
+        # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
+        normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median)[sel]
+    else:
+        normals = np.full((sel.size, 3), np.nan)
+    counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))
     counters["kept"] = int(sel.size)
-    out_int = inten[idx][sel] if inten is not None else np.zeros(sel.size, dtype=np.float32)
-    return PreprocessedScan(points=p[sel], times=t[sel], normals=out_normals, intensity=out_int,
+    if inten is not None:
+        out_int = np.nan_to_num(inten[sel], nan=0.0, posinf=0.0, neginf=0.0)
+    else:
+        out_int = np.zeros(sel.size, dtype=np.float32)
+    return PreprocessedScan(points=pts[sel], times=t, normals=normals, intensity=out_int,
                             ring=ring[sel], scan_duration=scan_duration, has_time=has_time,
                             stamp_shift=shift, counters=counters)
+
+
+@njit(cache=True, nogil=True)
+def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, keep):
+    """Filters of `preprocess` in one pass over the cloud, in cloud order.
+
+    Writes keep (N,) and sets ring to -1 for non-finite points and rings outside [0, n_rings).
+    Returns (nan, bad_ring, blind, far, filtered, t_min, t_max) over the finite points.
+    """
+    n = points.shape[0]
+    cnt = np.zeros(n_rings + 1, dtype=np.int64)
+    n_nan = 0
+    n_bad = 0
+    n_blind = 0
+    n_far = 0
+    n_filt = 0
+    tmin = np.inf
+    tmax = -np.inf
+    for i in range(n):
+        x = points[i, 0]
+        y = points[i, 1]
+        z = points[i, 2]
+        keep[i] = False
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)) or (has_time and not np.isfinite(times[i])):
+            n_nan += 1
+            ring[i] = -1
+            continue
+        g = ring[i]
+        if g < 0 or g >= n_rings:
+            n_bad += 1
+            ring[i] = -1
+            g = n_rings
+        if has_time:
+            tmin = min(tmin, times[i])
+            tmax = max(tmax, times[i])
+        r2 = x * x + y * y + z * z
+        if r2 < blind2:
+            n_blind += 1
+            continue
+        if r2 > max2:
+            n_far += 1
+            continue
+        if cnt[g] % k == 0:
+            keep[i] = True
+        else:
+            n_filt += 1
+        cnt[g] += 1
+    return n_nan, n_bad, n_blind, n_far, n_filt, tmin, tmax
 
 
 @njit(cache=True, nogil=True)
