@@ -178,6 +178,46 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
     return pipeline, results, wall, duration
 
 
+def run_pipeline_on_recording(rec, cfg: Config, on_result=None):
+    """Feed an in-memory `sim.Recording` (or anything with .scans and .imu) in arrival order.
+
+    A scan arrives when its sweep ends (stamp + last point time), an IMU sample at its stamp, as from a driver.
+    Returns (pipeline, results, wall_s).
+    """
+    pipeline = Pipeline(cfg)
+    results: List[ScanResult] = []
+    imu = rec.imu
+    scan_arrival = np.array([s.stamp + (float(np.nanmax(s.time)) if s.time is not None and len(s.time) else 0.0)
+                             for s in rec.scans])
+    imu_idx = np.searchsorted(imu.t, scan_arrival, side="right")
+    t0 = time.perf_counter()
+    k = 0
+    for scan, upto in zip(rec.scans, imu_idx):
+        for j in range(k, upto):
+            pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
+        k = max(k, upto)
+        new = pipeline.add_scan(scan)
+        if on_result is not None:
+            for r in new:
+                on_result(r)
+        results.extend(new)
+    for j in range(k, len(imu)):
+        pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
+    results.extend(pipeline.flush())
+    return pipeline, results, time.perf_counter() - t0
+
+
+def ate_of(results: List[ScanResult], gt) -> dict:
+    """ATE metrics of results against a ground-truth `(t, xyz, quat)` tuple or Trajectory."""
+    from loglio2_ros.io.trajectory import Trajectory, evaluate
+
+    if not isinstance(gt, Trajectory):
+        gt = Trajectory(*gt)
+    est = Trajectory(np.array([r.stamp for r in results]), np.array([r.p for r in results]).reshape(-1, 3),
+                     np.array([r.quat for r in results]).reshape(-1, 4))
+    return evaluate(gt, est)
+
+
 def run_offline(args) -> int:
     cfg = config_from_args(args)
     if not Path(args.bag).exists():

@@ -1,0 +1,179 @@
+"""`loglio2 bench pipeline`: where every millisecond of a scan goes, and how the cost grows.
+
+Prints (and writes as JSON): per-stage mean/p95 ms, scans per second, real-time factor, peak RSS; the JIT
+warm-up of a fresh process with a cold and with a warm numba cache (measured in subprocesses, so it is not
+hidden in the first scans); per-scan time vs points per scan (downsampling leaf 0.2-1.0 m) and vs elapsed time.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from loglio2_ros.core.config import Config
+from loglio2_ros.core.odometry import STAGES
+
+_WARMUP_SNIPPET = """
+import time, sys
+from loglio2_ros.bench.pipeline import warmup_seconds
+print(warmup_seconds())
+"""
+
+
+def warmup_seconds() -> float:
+    """Time to run a fresh pipeline on a tiny recording (all kernels compiled or loaded from the cache)."""
+    from loglio2_ros.replay import run_pipeline_on_recording
+    from loglio2_ros.sim import generate
+
+    rec = generate("street", seed=123, duration=2.6, lidar="hdl32")  # the simulator's own JIT is not counted
+    cfg = Config.from_flat(rec.params)
+    t0 = time.perf_counter()
+    run_pipeline_on_recording(rec, cfg)
+    return time.perf_counter() - t0
+
+
+def measure_jit(cache_dir: str | None = None) -> dict:
+    """Warm-up of fresh processes: cold cache (a new NUMBA_CACHE_DIR) then warm (the same dir again)."""
+    tmp = cache_dir or tempfile.mkdtemp(prefix="loglio2-numba-")
+    env = dict(os.environ, NUMBA_CACHE_DIR=tmp)
+    out = {}
+    for label in ("cold_cache_s", "warm_cache_s"):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-c", _WARMUP_SNIPPET], env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            out[label] = None
+            out[label + "_error"] = r.stderr.strip().splitlines()[-1:] or ["failed"]
+            continue
+        out[label] = float(r.stdout.strip().splitlines()[-1])
+        out[label.replace("_s", "_process_wall_s")] = wall
+    return out
+
+
+def _stage_stats(timings) -> dict:
+    out = {}
+    for s in STAGES:
+        v = np.asarray(timings.get(s, []), dtype=float)
+        out[s] = {"mean": float(v.mean()) if v.size else None, "p95": float(np.percentile(v, 95)) if v.size else None}
+    return out
+
+
+def run_once(rec, cfg: Config, skip: int = 3) -> dict:
+    from loglio2_ros.replay import ate_of, peak_rss_mb, run_pipeline_on_recording
+
+    points = []
+    pipeline, results, wall = run_pipeline_on_recording(rec, cfg, on_result=None)
+    for k in pipeline.timings:
+        pipeline.timings[k] = pipeline.timings[k][skip:]
+    total = np.asarray(pipeline.timings["total"])
+    duration = rec.scans[-1].stamp - rec.scans[0].stamp + 0.1
+    return {
+        "scans": len(rec.scans),
+        "scans_processed": pipeline.scans_processed,
+        "timing_ms": _stage_stats(pipeline.timings),
+        "scans_per_s": float(1000.0 / total.mean()) if total.size else None,
+        "realtime_factor": float((1000.0 / cfg.preprocess.scan_rate) / total.mean()) if total.size else None,
+        "wall_s": wall,
+        "duration_s": duration,
+        "ate_rmse_m": ate_of(results, rec.gt)["ate_rmse_m"] if results else None,
+        "peak_rss_mb": peak_rss_mb(),
+        "map": pipeline.voxel_map.stats(),
+        "total_per_scan_ms": total.tolist(),
+        "points_per_scan": [len(r.points_world) for r in results][skip:],
+        "_pipeline": pipeline,
+    }
+
+
+def run_cli(args) -> int:
+    from loglio2_ros.sim import generate
+
+    quick = getattr(args, "quick", False)
+    duration = 8.0 if quick else args.duration
+    report: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+
+    print("JIT warm-up in fresh processes (cold, then warm numba cache) ...", flush=True)
+    report["jit"] = measure_jit()
+    print(f"  cold cache {report['jit'].get('cold_cache_s')} s, warm cache {report['jit'].get('warm_cache_s')} s")
+
+    if args.bag:  # a given recording: timing of that bag only
+        from loglio2_ros.replay import run_pipeline_on_bag
+
+        cfg = Config.from_yaml(args.params) if args.params else Config()
+        pipeline, results, wall, duration = run_pipeline_on_bag(args.bag, cfg, progress=False)
+        report["main"] = {"scans_processed": pipeline.scans_processed, "timing_ms": _stage_stats(pipeline.timings),
+                          "wall_s": wall, "duration_s": duration}
+        print(json.dumps(report, indent=2))
+        if args.json:
+            Path(args.json).write_text(json.dumps(report, indent=2))
+        return 0
+    t0 = time.perf_counter()
+    rec = generate("street", seed=0, duration=duration, lidar="hdl32")
+    report["sim_s"] = time.perf_counter() - t0
+    cfg = Config.from_yaml(args.params) if args.params else Config.from_flat(rec.params)
+    warm = generate("street", seed=1, duration=3.0, lidar="hdl32")
+    run_once(warm, cfg)  # in-process warm-up so the measured run has no compilation
+
+    print(f"main run: hdl32 street, {duration:.0f} s, default config ...", flush=True)
+    main = run_once(rec, cfg)
+    main.pop("_pipeline")
+    report["main"] = {k: v for k, v in main.items() if k not in ("total_per_scan_ms", "points_per_scan")}
+    tot = np.asarray(main["total_per_scan_ms"])
+    # cost vs elapsed time: buckets of 10 s (use `loglio2 bench longrun` for minute buckets over 10 min)
+    bucket = int(10 * cfg.preprocess.scan_rate)
+    report["per_bucket_total_ms"] = [float(tot[i:i + bucket].mean()) for i in range(0, len(tot), bucket)
+                                     if len(tot[i:i + bucket]) >= bucket // 2]
+
+    scaling = []
+    short = generate("street", seed=2, duration=4.0 if quick else 15.0, lidar="hdl32")
+    for leaf in (0.2, 0.4, 0.6, 0.8, 1.0):
+        r = run_once(short, cfg.replace(**{"mapping.down_sample_size": leaf}))
+        scaling.append({"leaf_m": leaf, "points_per_scan": float(np.mean(r["points_per_scan"])),
+                        "total_ms": r["timing_ms"]["total"]["mean"], "ate_rmse_m": r["ate_rmse_m"]})
+    report["scaling_downsample"] = scaling
+
+    _print(report)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    if args.plot:
+        _plot(args.plot, tot, scaling)
+    return 0
+
+
+def _print(report: dict) -> None:
+    m = report["main"]
+    print(f"\nper-stage ms (mean / p95), {m['scans_processed']} scans, ATE {m['ate_rmse_m']:.3f} m")
+    for s, v in m["timing_ms"].items():
+        if v["mean"] is not None:
+            print(f"  {s:<11} {v['mean']:7.2f} / {v['p95']:7.2f}")
+    print(f"scans/s {m['scans_per_s']:.1f}, real-time factor {m['realtime_factor']:.2f}, "
+          f"peak RSS {m['peak_rss_mb']:.0f} MB")
+    print("total ms per 10 s bucket: " + ", ".join(f"{x:.1f}" for x in report["per_bucket_total_ms"]))
+    print("downsampling leaf -> points/scan, total ms, ATE:")
+    for s in report["scaling_downsample"]:
+        print(f"  {s['leaf_m']:.1f} m  {s['points_per_scan']:7.0f}  {s['total_ms']:6.1f} ms  {s['ate_rmse_m']:.3f} m")
+    j = report["jit"]
+    print(f"JIT warm-up: cold cache {j.get('cold_cache_s')}, warm cache {j.get('warm_cache_s')} s")
+
+
+def _plot(path, total, scaling) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].plot(total)
+    ax[0].set_xlabel("scan")
+    ax[0].set_ylabel("total ms")
+    ax[1].plot([s["points_per_scan"] for s in scaling], [s["total_ms"] for s in scaling], "o-")
+    ax[1].set_xlabel("points per scan")
+    ax[1].set_ylabel("mean total ms")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,396 @@
+"""The LOG-LIO2 pipeline (paper §VI, Fig. 3): pre-processing, IMU propagation and undistortion, iEKF with
+uncertainty-weighted point-to-plane residuals, voxel-map update. One object owns a scan's whole trip.
+
+The ROS node and the offline replay both feed the same `Pipeline` (`add_imu`, `add_scan`, `flush`), so
+they give the same trajectory. Modes reproduce the paper's ablation (Table I/II):
+  loglio2  full point model (range, bearing, incidence, roughness) + LUFA plane covariance
+  log2i    full point model, rigorous plane covariance (LOG2-i)
+  pvlio    range + bearing only, rigorous plane covariance (PV-LIO / VoxelMap)
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Deque, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from loglio2_ros.core import so3
+from loglio2_ros.core.config import Config
+from loglio2_ros.core.measurements import ImuSamples, Scan
+
+log = logging.getLogger("loglio2_ros.odometry")
+
+STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
+
+
+@dataclass
+class ScanResult:
+    stamp: float  # scan end time (s): the time of the pose
+    R: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    quat: np.ndarray  # (x, y, z, w)
+    cov6: np.ndarray  # pose covariance, ROS order [x y z rx ry rz]
+    omega: np.ndarray  # body angular velocity (bias corrected)
+    points_world: np.ndarray  # (N, 3) float32, downsampled, registered
+    points_world_dense: np.ndarray  # (M, 3) float32, all kept points, registered
+    timings_ms: Dict[str, float] = field(default_factory=dict)
+    degenerate: bool = False
+    n_effective: int = 0
+    status: str = "ok"  # ok | init | no_effective_points | reset
+
+
+class _Counters(collections.Counter):
+    pass
+
+
+class Pipeline:
+    """LiDAR-inertial odometry on arrays. See the module docstring."""
+
+    def __init__(self, config: Optional[Config] = None):
+        from loglio2_ros.core import ieskf
+        from loglio2_ros.core import imu as imu_mod
+        from loglio2_ros.core.voxel_map import VoxelMap
+
+        self.cfg = cfg = config or Config()
+        self._imu_mod = imu_mod
+        self._ieskf = ieskf
+        self._assoc_normals = None
+        self.R_LI, self.t_LI = cfg.extrinsic
+        self.mode = cfg.odometry.mode
+        self.full_model = self.mode in ("loglio2", "log2i")
+        self._map_args = dict(
+            voxel_size=cfg.mapping.voxel_size, max_layer=cfg.mapping.max_layer,
+            layer_point_size=list(cfg.mapping.layer_point_size), plannar_threshold=cfg.mapping.plannar_threshold,
+            max_points_size=cfg.mapping.max_points_size, n_min=cfg.cov_incremental.normal_cov_incre_min,
+            n_ctn=cfg.cov_incremental.normal_cov_update_interval,
+            lambda_threshold=cfg.cov_incremental.lambda_cov_threshold,
+            normal_threshold=cfg.cov_incremental.normal_cov_threshold, det_range=cfg.mapping.det_range,
+            mode="lufa" if self.mode == "loglio2" else "rigorous")
+        self._VoxelMap = VoxelMap
+        self.Q = np.diag(np.r_[np.full(3, cfg.noise_model.gyr_cov), np.full(3, cfg.noise_model.acc_cov),
+                               np.full(3, cfg.noise_model.b_gyr_cov), np.full(3, cfg.noise_model.b_acc_cov)])
+        self.counters: collections.Counter = collections.Counter()
+        self.timings: Dict[str, List[float]] = {s: [] for s in STAGES}
+        self._warned: set = set()
+        self.scans_received = 0
+        self.scans_processed = 0
+        self._reset_state()
+
+    # ------------------------------------------------------------------ buffering / synchronisation
+    def _reset_state(self) -> None:
+        self.voxel_map = self._VoxelMap(**self._map_args)
+        self._imu_t: Deque[float] = collections.deque()
+        self._imu_g: Deque[np.ndarray] = collections.deque()
+        self._imu_a: Deque[np.ndarray] = collections.deque()
+        self._scans: Deque[Scan] = collections.deque()
+        self._last_imu_t = -np.inf
+        self._last_scan_stamp = -np.inf
+        self._initializer = self._imu_mod.ImuInitializer(min_samples=self.cfg.odometry.init_imu_samples)
+        self.state = None
+        self.P = None
+        self._t_last = None  # time of the current state (last scan end)
+        self._last_sample = None  # last IMU sample used (carried into the next propagation)
+        self._acc_scale = 1.0
+        self._map_ready = False
+
+    def reset(self, reason: str) -> None:
+        """Clear filter, map and buffers (e.g. the bag looped); counted and logged once per event."""
+        log.warning("resetting odometry: %s", reason)
+        self.counters["resets"] += 1
+        self._reset_state()
+
+    def _warn_once(self, key: str, msg: str, *args) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(msg, *args)
+
+    def add_imu(self, t: float, gyro, acc) -> None:
+        gyro = np.asarray(gyro, dtype=float).reshape(3)
+        acc = np.asarray(acc, dtype=float).reshape(3)
+        t = float(t)
+        if not (np.isfinite(t) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(acc))):
+            self.counters["imu_dropped_nan"] += 1
+            self._warn_once("imu_nan", "IMU sample with NaN/inf dropped (counted in imu_dropped_nan)")
+            return
+        if t <= self._last_imu_t:
+            if t < self._last_imu_t - 1.0:
+                self.reset(f"IMU stamp jumped backwards by {self._last_imu_t - t:.3f} s")
+            else:
+                self.counters["imu_dropped_out_of_order"] += 1
+                self._warn_once("imu_order", "duplicate or out-of-order IMU stamp dropped "
+                                             "(counted in imu_dropped_out_of_order)")
+                return
+        if np.max(np.abs(gyro)) > self.cfg.odometry.max_gyro:
+            self.counters["imu_dropped_saturated"] += 1
+            self._warn_once("imu_sat", "IMU sample with |omega| > odometry.max_gyro = %.1f rad/s dropped",
+                            self.cfg.odometry.max_gyro)
+            return
+        self._imu_t.append(t)
+        self._imu_g.append(gyro)
+        self._imu_a.append(acc)
+        self._last_imu_t = t
+
+    def add_imu_batch(self, imu: ImuSamples) -> None:
+        for i in range(len(imu)):
+            self.add_imu(imu.t[i], imu.gyro[i], imu.acc[i])
+
+    def add_scan(self, scan: Scan) -> List[ScanResult]:
+        """Buffer a scan; process every buffered scan whose IMU coverage is complete."""
+        self.scans_received += 1
+        stamp = float(scan.stamp)
+        if not np.isfinite(stamp):
+            self.counters["scans_skipped_bad_stamp"] += 1
+            return []
+        if stamp < self._last_scan_stamp - 1e-3:
+            self.reset(f"LiDAR stamp jumped backwards by {self._last_scan_stamp - stamp:.3f} s (looped bag?)")
+        if np.isfinite(self._last_imu_t) and stamp > self._last_imu_t + 1.0 + self.cfg.odometry.imu_wait:
+            # far ahead of the IMU stream: a glitched stamp; waiting would stall every later scan
+            self.counters["scans_skipped_future_stamp"] += 1
+            self._warn_once("future", "scan stamped %.3f s ahead of the newest IMU sample dropped "
+                                      "(counted in scans_skipped_future_stamp)", stamp - self._last_imu_t)
+            return []
+        self._last_scan_stamp = stamp
+        self._scans.append(scan)
+        return self._drain(final=False)
+
+    def flush(self) -> List[ScanResult]:
+        """End of data: process what is left with the IMU that exists."""
+        return self._drain(final=True)
+
+    def _drain(self, final: bool) -> List[ScanResult]:
+        out = []
+        while self._scans:
+            scan = self._scans[0]
+            end_guess = scan.stamp + self._scan_span(scan)
+            newest_scan = self._scans[-1].stamp
+            covered = self._last_imu_t >= end_guess
+            waited_out = newest_scan - end_guess > self.cfg.odometry.imu_wait
+            if not (covered or waited_out or final):
+                break
+            self._scans.popleft()
+            if not covered:
+                self.counters["scans_imu_late"] += 1
+                self._warn_once("imu_late", "scan processed without IMU up to its end (IMU late or missing; "
+                                            "counted in scans_imu_late)")
+            res = self._process_guarded(scan)
+            if res is not None:
+                out.append(res)
+        return out
+
+    def _scan_span(self, scan: Scan) -> float:
+        if scan.time is None or len(scan.time) == 0:
+            return 0.0
+        t = scan.time[np.isfinite(scan.time)]
+        return float(max(t.max(), 0.0)) if t.size else 0.0
+
+    def _take_imu(self, t_end: float) -> ImuSamples:
+        """IMU samples up to t_end (inclusive); removed from the buffer."""
+        ts, gs, accs = [], [], []
+        while self._imu_t and self._imu_t[0] <= t_end:
+            ts.append(self._imu_t.popleft())
+            gs.append(self._imu_g.popleft())
+            accs.append(self._imu_a.popleft())
+        if not ts:
+            return ImuSamples.empty()
+        return ImuSamples(np.asarray(ts), np.asarray(gs), np.asarray(accs))
+
+    # ------------------------------------------------------------------ processing
+    def _process_guarded(self, scan: Scan) -> Optional[ScanResult]:
+        try:
+            return self.process(scan)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as e:
+            self.counters["scans_failed"] += 1
+            log.error("scan at %.3f failed and was skipped: %s", scan.stamp, e)
+            return None
+
+    def process(self, scan: Scan) -> Optional[ScanResult]:
+        """One scan through the whole graph (IMU must already be buffered up to the scan end)."""
+        from loglio2_ros.core import preprocess as pre
+
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        timings: Dict[str, float] = {}
+        self.counters["scans"] += 1
+
+        # --- pre-processing: fields, blind, decimation, Ring FALS (§VI-A)
+        ps = pre.preprocess(scan, blind=cfg.preprocess.blind, point_filter_num=cfg.preprocess.point_filter_num,
+                            n_rings=cfg.preprocess.scan_line, n_cols=cfg.preprocess.Horizon_SCAN,
+                            compute_normals=cfg.normal.compute_normal, max_range=cfg.preprocess.max_range)
+        for k, v in ps.counters.items():
+            if k in ("nan_points", "blind_points", "no_normal_points", "range_points", "ring_dropped"):
+                self.counters[k] += int(v)
+        if ps.counters.get("derived_rings"):
+            self._warn_once("rings", "cloud has no ring field: rings derived from elevation angles")
+        if not ps.has_time and cfg.odometry.undistort:
+            self._warn_once("notime", "cloud has no per-point time field: no undistortion")
+        scan_start = float(scan.stamp) + float(ps.counters.get("stamp_shift", 0.0))
+        scan_end = scan_start + float(ps.scan_duration)
+        timings["preprocess"] = (time.perf_counter() - t0) * 1e3
+        imu = self._take_imu(scan_end)
+
+        if len(ps.points) < 5:
+            self.counters["scans_skipped_empty"] += 1
+            self._warn_once("empty", "scan with fewer than 5 valid points skipped (counted in scans_skipped_empty)")
+            return None
+
+        # --- IMU initialisation (static), first map from the first initialised scan
+        if self.state is None:
+            self._initializer.add(imu)
+            if not self._initializer.ready:
+                self.counters["scans_skipped_init"] += 1
+                return None
+            self.state, self.P, self._acc_scale = self._initializer.initialise()
+            self._last_sample = self._initializer.last_sample
+            self._t_last = scan_end
+            pts_l = ps.points  # at rest: no undistortion needed for the first map
+            cov_l = self._lidar_covariance(pts_l, ps.normals, None)
+            self._update_map(pts_l, cov_l, ps.normals)
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            self.scans_processed += 1
+            return self._result(scan_end, pts_l, pts_l, timings, status="init", n_eff=0, degenerate=False)
+
+        # --- forward propagation (FAST-LIO2 midpoint) and backward undistortion to the scan end
+        t1 = time.perf_counter()
+        state_prev, P_prev = self.state, self.P
+        state, P, traj = self._imu_mod.propagate(
+            self.state, self.P, imu, self._t_last, scan_end, self.Q, self._acc_scale,
+            last_sample=self._last_sample, max_gap=cfg.odometry.imu_max_gap)
+        if traj.gap_s > cfg.odometry.imu_max_gap:
+            self.counters["imu_gaps"] += 1
+            log.warning("IMU gap of %.3f s before the scan at %.3f: propagated with the last sample, P inflated",
+                        traj.gap_s, scan_end)
+        if len(imu):
+            self._last_sample = (imu.t[-1], imu.gyro[-1], imu.acc[-1])
+        if cfg.odometry.undistort and ps.has_time:
+            pts_l = self._imu_mod.undistort(ps.points, ps.times, scan_start, traj, self.R_LI, self.t_LI)
+        else:
+            pts_l = ps.points
+        timings["undistort"] = (time.perf_counter() - t1) * 1e3
+
+        # --- downsampling and point covariance (§IV)
+        t2 = time.perf_counter()
+        if cfg.mapping.down_sample_size > 0:
+            pts_ds, _, nrm_ds = pre.voxel_downsample(pts_l, ps.times, ps.normals, cfg.mapping.down_sample_size)[:3]
+        else:
+            pts_ds, nrm_ds = pts_l, ps.normals
+        cov_rb = self._lidar_covariance(pts_ds, None, None)  # range + bearing, eq. (5) without the surface terms
+        timings["downsample"] = (time.perf_counter() - t2) * 1e3
+
+        # --- iterated update with re-association every iteration (eqs. 22, 23)
+        t3 = time.perf_counter()
+        measure = self._make_measurement(pts_ds, nrm_ds, cov_rb)
+        state, P, info = self._ieskf.iterated_update(
+            state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
+            degenerate_ratio=cfg.odometry.degeneracy_threshold)
+        timings["ieskf"] = (time.perf_counter() - t3) * 1e3
+        n_eff = int(info.get("effective", 0))
+        status = "ok"
+        if info.get("skipped"):
+            self.counters["no_effective_points"] += 1
+            status = "no_effective_points"
+            log.warning("no effective points in the scan at %.3f: IMU-only prediction kept", scan_end)
+        degenerate = bool(info.get("degenerate", False))
+        if degenerate:
+            self.counters["degenerate_scans"] += 1
+
+        # --- divergence guard
+        if not self._ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
+            self.counters["divergence_resets"] += 1
+            self.reset("state diverged (velocity or bias beyond physical bounds)")
+            return None
+        self.state, self.P, self._t_last = state, P, scan_end
+
+        # --- map update with the updated state (§VI-C)
+        t4 = time.perf_counter()
+        if status == "ok":
+            cov_l = self._lidar_covariance(pts_ds, nrm_ds, self._last_assoc_normals(pts_ds))
+            self._update_map(pts_ds, cov_l, nrm_ds)
+        timings["map_update"] = (time.perf_counter() - t4) * 1e3
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        for k, v in timings.items():
+            self.timings[k].append(v)
+        self.scans_processed += 1
+        return self._result(scan_end, pts_ds, pts_l, timings, status=status, n_eff=n_eff, degenerate=degenerate)
+
+    # ------------------------------------------------------------------ helpers of `process`
+    def _lidar_covariance(self, pts_l: np.ndarray, point_normals: Optional[np.ndarray],
+                          plane_normals_l: Optional[np.ndarray]) -> np.ndarray:
+        """LiDAR-frame point covariance, eq. (5); surface terms only in the full model and with a plane normal."""
+        from loglio2_ros.core.uncertainty import point_covariance
+
+        cfg = self.cfg
+        if not self.full_model or plane_normals_l is None:
+            return point_covariance(pts_l, cfg.noise_model.ranging_cov, cfg.sigma_omega_rad)
+        return point_covariance(pts_l, cfg.noise_model.ranging_cov, cfg.sigma_omega_rad,
+                                plane_normals=plane_normals_l, point_normals=point_normals,
+                                roughness_eta=cfg.cov_scale.roughness_cov_scale,
+                                incident_scale=cfg.cov_scale.incident_cov_scale,
+                                incident_max=cfg.cov_scale.incident_cov_max)
+
+    def _world_cov(self, pts_l, cov_l, state, P) -> np.ndarray:
+        """World covariance with pose uncertainty (anchors §2.1; LiDAR-frame lever arm)."""
+        from loglio2_ros.core.uncertainty import world_covariance
+
+        return world_covariance(pts_l, cov_l, state.R, state.p, self.R_LI, self.t_LI, P[3:6, 3:6], P[0:3, 0:3])
+
+    def _make_measurement(self, pts_l: np.ndarray, normals_l: np.ndarray, cov_rb: np.ndarray):
+        """h(x) of the iEKF: associate, residuals z = -n^T(p_w - q) (eq. 22), weights 1/sigma^2 (eq. 23)."""
+        P_prior = self.P
+        vm = self.voxel_map
+        R_LI, t_LI = self.R_LI, self.t_LI
+        pts_b = pts_l @ R_LI.T + t_LI
+        self._assoc_normals = None
+
+        def measure(state):
+            R, p = state.R, state.p
+            p_w = pts_b @ R.T + p
+            cov_w = self._world_cov(pts_l, cov_rb, state, P_prior)  # association gate: pose uncertainty included
+            a = vm.associate(p_w, cov_w, sensor_pos=R @ t_LI + p)
+            idx = np.flatnonzero(a.valid)
+            n_w = a.normal[idx]
+            R_wl = R @ R_LI
+            n_l = n_w @ R_wl  # rows: R_wl^T n, the plane normal in the LiDAR frame
+            normals_full = np.full_like(pts_l, np.nan)
+            normals_full[idx] = n_l
+            self._assoc_normals = normals_full
+            cov_l = self._lidar_covariance(pts_l[idx], normals_l[idx], n_l)
+            point_var = np.einsum("ni,nij,nj->n", n_l, cov_l, n_l)  # n^T R_wl Sigma_L R_wl^T n
+            J = np.concatenate([p_w[idx] - a.center[idx], -n_w], axis=1)  # d r / d[n; q]
+            plane_var = np.einsum("ni,nij,nj->n", J, a.plane_cov[idx], J)
+            sigma2 = np.maximum(point_var + plane_var, 1e-12)
+            H = self._ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
+            return H, -a.residual[idx], 1.0 / sigma2
+
+        return measure
+
+    def _last_assoc_normals(self, pts_l: np.ndarray) -> Optional[np.ndarray]:
+        n = self._assoc_normals
+        return n if n is not None and n.shape == pts_l.shape else None
+
+    def _update_map(self, pts_l: np.ndarray, cov_l: np.ndarray, normals_l: Optional[np.ndarray]) -> None:
+        state, P = self.state, self.P
+        R_wl = state.R @ self.R_LI
+        p_w = (pts_l @ self.R_LI.T + self.t_LI) @ state.R.T + state.p
+        cov_w = self._world_cov(pts_l, cov_l, state, P)
+        normals_w = None if normals_l is None else normals_l @ R_wl.T
+        sensor = state.R @ self.t_LI + state.p
+        self.voxel_map.update(p_w, cov_w, normals_w, sensor_pos=sensor)
+        self.voxel_map.prune(state.p)
+
+    def _result(self, stamp, pts_ds, pts_dense, timings, status, n_eff, degenerate) -> ScanResult:
+        s = self.state
+        T = lambda pts: ((pts @ self.R_LI.T + self.t_LI) @ s.R.T + s.p).astype(np.float32)  # noqa: E731
+        omega = np.zeros(3) if self._last_sample is None else np.asarray(self._last_sample[1]) - s.bg
+        return ScanResult(stamp=stamp, R=s.R.copy(), p=s.p.copy(), v=s.v.copy(), quat=so3.quat_from_matrix(s.R),
+                          cov6=self.P[0:6, 0:6].copy(), omega=omega, points_world=T(pts_ds),
+                          points_world_dense=T(pts_dense), timings_ms=timings, degenerate=degenerate,
+                          n_effective=n_eff, status=status)
+
+    def summary(self) -> dict:
+        from loglio2_ros.replay import build_summary
+
+        return build_summary(self, [], wall_s=0.0, duration_s=0.0)
