@@ -228,3 +228,17 @@ def test_max_range_and_decimation_per_ring():
     per_ring = np.bincount(ring[mid], minlength=32)
     np.testing.assert_array_equal(np.bincount(out.ring, minlength=32), (per_ring + 3) // 4)
     assert c["kept"] + c["filtered_points"] + c["blind_points"] + c["far_points"] == len(pts)
+
+
+def test_invalid_arguments_are_refused():
+    pts, ring, t = room_scan(seed=11)
+    scan = Scan(0.0, pts, ring=ring, time=t)
+    for kw in (dict(blind=-1.0), dict(point_filter_num=0), dict(n_rings=0), dict(n_cols=2),
+               dict(max_range=0.5)):
+        args = dict(blind=1.0, point_filter_num=1, n_rings=32, n_cols=360)
+        args.update(kw)
+        with pytest.raises(ValueError):
+            preprocess(scan, **args)
+    with pytest.raises(ValueError):
+        preprocess(Scan(0.0, np.zeros((4, 2))), 1.0, 1, 32, 360)
+    assert len(preprocess(Scan(0.0, np.zeros(0)), 1.0, 1, 32, 360)) == 0

@@ -111,7 +111,9 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     than `max_range` -> keep every `point_filter_num`-th point of each ring -> sort by time.
     Points without a normal are kept (and counted); the reference drops them.
     """
-    pts = np.asarray(scan.points, dtype=np.float64)
+    pts = np.ascontiguousarray(scan.points, dtype=np.float64)
+    if pts.size == 0:
+        pts = pts.reshape(0, 3)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"scan.points must be (N, 3), got {pts.shape}")
     blind = float(blind)
@@ -121,6 +123,10 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     if point_filter_num < 1:
         raise ValueError(f"point_filter_num must be >= 1, got {point_filter_num}")
     n_rings = int(n_rings)
+    if n_rings < 1 or int(n_cols) < 3:
+        raise ValueError(f"range image must be at least 1 x 3 (scan_line x Horizon_SCAN), got {n_rings} x {n_cols}")
+    if not (float(max_range) > blind):
+        raise ValueError(f"max_range must exceed blind ({blind}), got {max_range}")
     n = pts.shape[0]
     counters = {"input_points": n, "nan_points": 0, "bad_ring_points": 0, "blind_points": 0,
                 "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "kept": 0,
@@ -132,7 +138,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         a = np.asarray(a)
         if a.shape != (n,):
             raise ValueError(f"scan.{name} must have shape ({n},), got {a.shape}")
-        return a.astype(dtype, copy=False)
+        return np.ascontiguousarray(a, dtype=dtype)
 
     time_ = _field(scan.time, "time", np.float64)
     ring_ = _field(scan.ring, "ring", np.int64)
