@@ -16,7 +16,11 @@ from numba import njit
 
 log = logging.getLogger(__name__)
 
-ROT_MAX = 0.1  # max sine of the eigenbasis rotation in one LUFA step: eqs. (10), (15), (17) assume theta_j ~ 0
+# Eigenbasis rotation guard (dimensionless): eqs. (10), (15), (17) assume theta_j ~ 0 between steps. When
+# lambda_2 ~ lambda_3 the in-plane eigenvectors turn by up to ~0.1 rad per point at n ~ 250 and the eigenvalue
+# variances of eq. (17) drift by ~4 theta per step; a LUFA step whose eigenbasis turned by more than
+# asin(ROT_MAX) is refused (rigorous instead). 1.0 disables the guard (the paper's plain LUFA).
+ROT_MAX = 0.03
 _GAP_REL = 1e-12  # eigen-gaps below this (relative to lambda_max) are clamped: near-infinite normal covariance
 
 
@@ -309,17 +313,19 @@ def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_thresh
 
 
 @njit(cache=True, nogil=True)
-def plane_lufa_step_nb(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold):
+def plane_lufa_step_nb(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
+                       rotation_threshold=ROT_MAX):
     """One LUFA step in place for the k-th point p (k = count after adding p) with covariance cov_p.
 
     Always applies Welford (eqs. (6), (8)) and the eigen-decomposition (signs continuous). Returns False,
     leaving cov6/eigvar untouched, when the increment test trips (|second term of eq. (14)| summed over
     m = 2, 3 > normal_threshold, or |second term of eq. (9)| for lambda_1 > lambda_threshold): the caller
     must then recompute rigorously. Otherwise updates cov6 (eqs. (15), (16), (18)-(20)) and eigvar
-    (eqs. (12), (17)) and returns True.
+    (eqs. (12), (17)) and returns True. Also refuses (False) a step whose eigenbasis turned by more than
+    asin(rotation_threshold) (optional argument, default ROT_MAX; 1.0 disables it).
     """
     return _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
-                      True, True, ROT_MAX)
+                      True, True, rotation_threshold)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -332,7 +338,8 @@ STATUS_RIGOROUS = 2  # Welford only; plane flagged for a rigorous recompute
 
 @njit(cache=True, nogil=True)
 def plane_update_batch_nb(plane_idx, points, covs, count, center, A, evals, evecs, cov6, eigvar, n_since,
-                          needs_rigorous, n_min, n_ctn, n_max, lambda_threshold, normal_threshold, status):
+                          needs_rigorous, n_min, n_ctn, n_max, lambda_threshold, normal_threshold, status,
+                          rotation_threshold=ROT_MAX):
     """Add points (M, 3) with covariances (M, 3, 3) to planes plane_idx (M,), in order, O(1) per point.
 
     Per-plane state arrays are indexed by plane: count (P,) int64, center (P,3), A (P,3,3), evals (P,3),
@@ -359,7 +366,7 @@ def plane_update_batch_nb(plane_idx, points, covs, count, center, A, evals, evec
             status[j] = STATUS_RIGOROUS
             continue
         ok = plane_lufa_step_nb(k, center[i], A[i], evals[i], evecs[i], cov6[i], eigvar[i], points[j], covs[j],
-                                lambda_threshold, normal_threshold)
+                                lambda_threshold, normal_threshold, rotation_threshold)
         if ok:
             n_since[i] += 1
             status[j] = STATUS_LUFA
@@ -397,11 +404,13 @@ class IncrementalPlane:
     rigorous_updates, lufa_updates, ignored (points refused once frozen).
     """
 
-    def __init__(self, n_min=200, n_ctn=100, n_max=1000, lambda_threshold=1e-3, normal_threshold=1e-3):
+    def __init__(self, n_min=200, n_ctn=100, n_max=1000, lambda_threshold=1e-3, normal_threshold=1e-3,
+                 rotation_threshold=ROT_MAX):
         if not (0 < n_min < n_max) or n_ctn < 1:
             raise ValueError(f"need 0 < n_min < n_max and n_ctn >= 1 (got {n_min}, {n_max}, {n_ctn})")
         self.n_min, self.n_ctn, self.n_max = int(n_min), int(n_ctn), int(n_max)
         self.lambda_threshold, self.normal_threshold = float(lambda_threshold), float(normal_threshold)
+        self.rotation_threshold = float(rotation_threshold)
         self._count = np.zeros(1, np.int64)
         self._center = np.zeros((1, 3))
         self._A = np.zeros((1, 3, 3))
@@ -449,7 +458,7 @@ class IncrementalPlane:
         self.ignored += plane_update_batch_nb(idx, pts, cv, self._count, self._center, self._A, self._evals,
                                               self._evecs, self._cov6, self._eigvar, self._n_since, self._needs,
                                               self.n_min, self.n_ctn, self.n_max, self.lambda_threshold,
-                                              self.normal_threshold, status)
+                                              self.normal_threshold, status, self.rotation_threshold)
         taken = status != STATUS_FROZEN
         nt = int(taken.sum())
         self._pts[k0:k0 + nt] = pts[taken]
