@@ -146,8 +146,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
 
     if ring_ is None:
         ring = rings_from_elevation(pts, n_rings)
-        counters["derived_rings"] = 1
-        _warn_once("derived_rings", "cloud has no ring field: rings derived from elevation angles")
+        counters["derived_rings"] = 1  # the caller warns once (as for a missing time field)
     else:
         ring = ring_.copy()
     has_time = time_ is not None
