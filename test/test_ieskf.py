@@ -201,6 +201,8 @@ def test_invalid_rows_are_dropped_and_counted():
         H, z, r = fn(x)
         return H[3:], z[3:], r[3:]
 
+    with pytest.raises(ValueError):
+        ieskf.iterated_update(prior, P, lambda x: (np.zeros((10, 18)), np.zeros(10), np.ones(10)))
     xa, Pa, ia = ieskf.iterated_update(prior, P, dirty, max_iter=3)
     xb, Pb, _ = ieskf.iterated_update(prior, P, clean, max_iter=3)
     assert ia["n_invalid"] == 3 * ia["iterations"] and ia["effective"] == pb.shape[0] - 3

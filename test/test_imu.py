@@ -166,7 +166,7 @@ def test_covariance_propagation_matches_numeric_linearisation():
     assert traj.info["n_steps"] == 1 and traj.last_sample[0] == t1
 
 
-def test_gap_propagates_and_inflates_covariance(caplog):
+def test_gap_propagates_and_inflates_covariance():
     st = State()
     acc_rest = np.array([0.0, 0.0, G])
     P0 = np.eye(18) * 1e-4
@@ -197,6 +197,10 @@ def test_propagate_bookkeeping_and_errors():
     _, _, tr = imu.propagate(st, P0, ImuSamples(t, g, a), 0.0, 0.1, Q_REF, 1.0)
     assert tr.info["n_dropped"] == 2 and tr.info["n_future"] == 1 and tr.info["n_used"] == 3
     assert tr.last_sample[0] == 0.03
+    # samples at or before t_start: the newest is the head of the first step, older ones are stale
+    t2 = np.array([-0.03, -0.02, -0.01, 0.01, 0.02])
+    _, _, tr2 = imu.propagate(st, P0, ImuSamples(t2, g[:5], a[:5]), 0.0, 0.02, Q_REF, 1.0)
+    assert tr2.info["n_stale"] == 2 and tr2.info["n_used"] == 2 and tr2.info["n_steps"] == 2
     with pytest.raises(ValueError):
         imu.propagate(st, P0, ImuSamples(t, g, a), 0.1, 0.0, Q_REF, 1.0)
     with pytest.raises(imu.ImuError):

@@ -163,12 +163,16 @@ def point_to_plane_residual(R, p, points_body, normals, centers) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------------------
 # iterated update
 
-def _checked_measurement(out, state_dim6=6):
+def _checked_measurement(out):
     try:
         H, z, r_inv = out
     except (TypeError, ValueError):
         raise TypeError("measure_fn must return (H (m,6), z (m,), r_inv (m,))") from None
-    H = np.asarray(H, dtype=np.float64).reshape(-1, state_dim6) if np.size(H) else np.empty((0, 6))
+    H = np.asarray(H, dtype=np.float64)
+    if H.size == 0:
+        H = np.empty((0, 6))
+    elif H.ndim != 2 or H.shape[1] != 6:
+        raise ValueError(f"measure_fn must return H of shape (m, 6) over [p, theta], got {H.shape}")
     z = np.asarray(z, dtype=np.float64).reshape(-1)
     r_inv = np.asarray(r_inv, dtype=np.float64).reshape(-1)
     if not (H.shape[0] == z.shape[0] == r_inv.shape[0]):

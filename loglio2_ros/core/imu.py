@@ -38,6 +38,9 @@ from loglio2_ros.core.measurements import ImuSamples
 log = logging.getLogger(__name__)
 
 
+_MAX_GAP_SUBSTEPS = 2000
+
+
 class ImuError(ValueError):
     """Raised when the IMU data cannot support the requested operation (e.g. no sample at all)."""
 
@@ -448,7 +451,8 @@ def propagate(state: State, P: np.ndarray, imu: ImuSamples, t_start: float, t_en
     w_in = mw[base] + frac * (mw[top] - mw[base])
     a_in = ma[base] + frac * (ma[top] - ma[base])
     dur = b_b - a_b
-    nsub = np.where(is_gap, np.maximum(1, np.ceil(dur / max_gap - 1e-9)).astype(np.int64), 1)
+    # gap steps are split into sub-steps of <= max_gap (at most _MAX_GAP_SUBSTEPS per gap)
+    nsub = np.where(is_gap, np.clip(np.ceil(dur / max_gap - 1e-9), 1, _MAX_GAP_SUBSTEPS), 1).astype(np.int64)
     rep = np.repeat(np.arange(n_int), nsub)
     sub_k = np.arange(rep.shape[0]) - np.repeat(np.cumsum(nsub) - nsub, nsub)
     sub_h = dur[rep] / nsub[rep]
