@@ -18,6 +18,9 @@ Differences from the reference, on purpose:
   (empty pixels use the mean elevation of their row and the centre azimuth of their column).
 - Windows wrap around horizontally at 360 deg; rows are clipped at the top/bottom image edge
   (no reflected duplicate rows).
+- The 5 x 5 median runs a branchless median-of-25 network (other sizes: selection); with an even
+  number of valid neighbours the centre pixel counts twice.
+- The row direction does not matter (Ouster's ring 0 is the top beam, Velodyne's the bottom one).
 - Pixels whose window holds too few valid pixels (fewer than `min_valid`, or all on one row or
   one column, or a singular M) get NaN normals, as do points that are not finite or whose ring
   is outside [0, n_rings).
