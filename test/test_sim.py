@@ -154,6 +154,39 @@ def test_noisy_points_residual_is_at_noise_level():
     assert 0.015 < drop < 0.025
 
 
+@pytest.mark.parametrize("kappa", [0.0, 0.5])
+def test_floor_residual_follows_range_bearing_incidence_model(kappa):
+    """Floor points seen at rest: z_err / cos(a) ~ N(0, s_d^2 + min(k (d s_w tan a)^2, cap) + (d s_w tan a)^2).
+
+    The last term is the first-order effect of the bearing error on a plane; the middle one is eq. (3).
+    """
+    from loglio2_ros.sim import LidarNoise
+
+    ln = LidarNoise(sigma_d=0.005, sigma_omega_deg=0.1, incident_scale=kappa, incident_max=0.005, dropout=0.0)
+    rec = generate("indoor", 6, 0.1, lidar="hdl32", lidar_noise=ln, roughness=False)
+    s = rec.scans[0]
+    R_WL, p_WL = rec.lidar_pose(np.array([s.stamp]))
+    pw = s.points @ R_WL[0].T + p_WL[0]
+    d = np.linalg.norm(s.points, axis=1)
+    el = np.deg2rad(np.linspace(-30.67, 10.67, 32))[s.ring]
+    cos_a = np.abs((s.points / d[:, None]) @ R_WL[0].T[:, 2])
+    tan_a = np.sqrt(1 - cos_a ** 2) / cos_a
+    b = (d * np.deg2rad(0.1) * tan_a) ** 2
+    var_hi = 0.005 ** 2 + np.minimum(0.5 * b, 0.005) + b
+    u = pw[:, 2] / cos_a
+    # floor returns at incidence below ~70 deg; a 4-sigma gate (of the wider model) drops the few hits on
+    # furniture sides just above the floor
+    sel = (np.abs(u) < 4.0 * np.sqrt(var_hi)) & (el < np.deg2rad(-20.0)) & (np.abs(pw[:, 2]) < 0.1)
+    assert sel.sum() > 5000
+
+    def ratio(k):
+        var = 0.005 ** 2 + np.minimum(k * b, 0.005) + b
+        return np.mean(u[sel] ** 2 / var[sel])
+
+    assert abs(ratio(kappa) - 1.0) < 0.1, ratio(kappa)
+    assert abs(ratio(0.5 - kappa) - 1.0) > 0.2, ratio(0.5 - kappa)   # the other kappa does not explain it
+
+
 def test_beam_directions_and_fields():
     for name, model in LIDAR_MODELS.items():
         rec = generate("indoor", 4, 0.2, lidar=name, noise=False)
