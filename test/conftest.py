@@ -30,9 +30,9 @@ def ros_context():
 
 @pytest.fixture(scope="session")
 def sim_recording(tmp_path_factory):
-    """A 7 s simulated hdl32 street recording: dict(bag=..., groundtruth=..., params=...)."""
+    """A 5 s simulated hdl32 street recording (2 s at rest, 600 columns): dict(bag=, groundtruth=, params=)."""
     from loglio2_ros.sim import generate, write_recording
 
     out = tmp_path_factory.mktemp("sim_street")
-    rec = generate("street", seed=3, duration=7.0, lidar="hdl32")
+    rec = generate("street", seed=3, duration=5.0, lidar="hdl32", n_cols=600)
     return {k: str(v) for k, v in write_recording(rec, out, storage="mcap").items()}
