@@ -53,24 +53,96 @@ def plane_welford_nb(k, center, A, p):
 
 
 @njit(cache=True, nogil=True)
+def _jacobi3(B, V):
+    """Cyclic Jacobi on the symmetric 3x3 B in place (B <- P^T B P, diagonal on return), V <- V P."""
+    for _sweep in range(50):
+        off = B[0, 1] * B[0, 1] + B[0, 2] * B[0, 2] + B[1, 2] * B[1, 2]
+        dg = B[0, 0] * B[0, 0] + B[1, 1] * B[1, 1] + B[2, 2] * B[2, 2]
+        if off <= 1e-34 * dg or off == 0.0:
+            return
+        for pq in range(3):
+            p = 0 if pq < 2 else 1
+            q = 1 if pq == 0 else 2
+            apq = B[p, q]
+            if apq == 0.0:
+                continue
+            theta = (B[q, q] - B[p, p]) / (2.0 * apq)
+            t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+            if theta < 0.0:
+                t = -t
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            for r in range(3):
+                bp = B[r, p]
+                bq = B[r, q]
+                B[r, p] = c * bp - s * bq
+                B[r, q] = s * bp + c * bq
+            for r in range(3):
+                bp = B[p, r]
+                bq = B[q, r]
+                B[p, r] = c * bp - s * bq
+                B[q, r] = s * bp + c * bq
+            for r in range(3):
+                vp = V[r, p]
+                vq = V[r, q]
+                V[r, p] = c * vp - s * vq
+                V[r, q] = s * vp + c * vq
+
+
+@njit(cache=True, nogil=True)
 def plane_eigen_nb(A, evals, evecs):
-    """Eigen-decomposition of A in place: evals ascending, evecs columns; each column's sign kept continuous
-    with the evecs passed in (u_j^k . u_j^{k-1} >= 0), unless those are all zero (first fit)."""
-    w, V = np.linalg.eigh(A)
+    """Eigen-decomposition of the symmetric A in place: evals ascending, evecs columns.
+
+    Jacobi sweeps warm-started from the evecs passed in (orthonormal, or all zero for a first fit), so a
+    LUFA step costs one or two sweeps; each column's sign is kept continuous with the previous evecs
+    (u_j^k . u_j^{k-1} >= 0)."""
     prev_set = False
     for a in range(3):
         for b in range(3):
             if evecs[a, b] != 0.0:
                 prev_set = True
-    for j in range(3):
-        s = 1.0
-        if prev_set:
-            dot = V[0, j] * evecs[0, j] + V[1, j] * evecs[1, j] + V[2, j] * evecs[2, j]
-            if dot < 0.0:
-                s = -1.0
-        evals[j] = w[j]
+    U0 = np.empty((3, 3))
+    if prev_set:
         for a in range(3):
-            evecs[a, j] = s * V[a, j]
+            for b in range(3):
+                U0[a, b] = evecs[a, b]
+    else:
+        for a in range(3):
+            for b in range(3):
+                U0[a, b] = 1.0 if a == b else 0.0
+    # B = U0^T A U0
+    T = np.empty((3, 3))
+    B = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            T[a, b] = A[a, 0] * U0[0, b] + A[a, 1] * U0[1, b] + A[a, 2] * U0[2, b]
+    for a in range(3):
+        for b in range(3):
+            B[a, b] = U0[0, a] * T[0, b] + U0[1, a] * T[1, b] + U0[2, a] * T[2, b]
+    V = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            V[a, b] = 1.0 if a == b else 0.0
+    _jacobi3(B, V)
+    # sort ascending
+    o0, o1, o2 = 0, 1, 2
+    if B[o0, o0] > B[o1, o1]:
+        o0, o1 = o1, o0
+    if B[o1, o1] > B[o2, o2]:
+        o1, o2 = o2, o1
+    if B[o0, o0] > B[o1, o1]:
+        o0, o1 = o1, o0
+    order = (o0, o1, o2)
+    for j in range(3):
+        oj = order[j]
+        evals[j] = B[oj, oj]
+        dot = 0.0
+        for a in range(3):
+            T[a, j] = U0[a, 0] * V[0, oj] + U0[a, 1] * V[1, oj] + U0[a, 2] * V[2, oj]
+            dot += T[a, j] * U0[a, j]
+        sg = -1.0 if (prev_set and dot < 0.0) else 1.0
+        for a in range(3):
+            evecs[a, j] = sg * T[a, j]
 
 
 @njit(cache=True, nogil=True)
@@ -211,23 +283,55 @@ def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
 # LUFA, eqs. (12), (14)-(20): O(1) per point
 # ---------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
+def _mm(X, Y, out):
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = X[a, 0] * Y[0, b] + X[a, 1] * Y[1, b] + X[a, 2] * Y[2, b]
+
+
+@njit(cache=True, nogil=True)
+def _mmt(X, Y, out):
+    """out = X Y^T"""
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = X[a, 0] * Y[b, 0] + X[a, 1] * Y[b, 1] + X[a, 2] * Y[b, 2]
+
+
+@njit(cache=True, nogil=True)
 def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
                full_rotation, increment_terms, rot_max):
     kf = float(k)
-    U0 = evecs.copy()
-    L0 = evals.copy()
-    d = plane_welford_nb(k, center, A, p)  # eqs. (6), (8); d = p_k - m^{k-1}
+    ws = np.empty((12, 3, 3))  # one allocation for all 3x3 temporaries
+    U0, U1, R, Jn, Q, X1, X2, Snn, Snq, Sqq, T, W = (ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7],
+                                                     ws[8], ws[9], ws[10], ws[11])
+    vs = np.empty((6, 3))
+    L0, d, c, c0, jl = vs[0], vs[1], vs[2], vs[3], vs[4]
+    for a in range(3):
+        L0[a] = evals[a]
+        for b in range(3):
+            U0[a, b] = evecs[a, b]
+    # Welford, eqs. (6), (8); d = p_k - m^{k-1}
+    for a in range(3):
+        d[a] = p[a] - center[a]
+    plane_welford_nb(k, center, A, p)
     plane_eigen_nb(A, evals, evecs)  # signs continuous with U0
-    U1 = evecs
+    for a in range(3):
+        for b in range(3):
+            U1[a, b] = evecs[a, b]
     l1, l2, l3 = evals[0], evals[1], evals[2]
-    # R[a, j] = u_a^{k-1} . u_j^k (signed)
-    R = U0.T @ U1
-    c = U1.T @ d  # c_j = Delta . u_j^k  (= d cos(phi_j^k))
-    c0 = U0.T @ d  # Delta . u_j^{k-1}
+    for a in range(3):
+        for j in range(3):
+            R[a, j] = U0[0, a] * U1[0, j] + U0[1, a] * U1[1, j] + U0[2, a] * U1[2, j]  # u_a^{k-1} . u_j^k
+    for j in range(3):
+        c[j] = U1[0, j] * d[0] + U1[1, j] * d[1] + U1[2, j] * d[2]  # Delta . u_j^k = d cos(phi_j^k)
+        c0[j] = U0[0, j] * d[0] + U0[1, j] * d[1] + U0[2, j] * d[2]  # Delta . u_j^{k-1}
     ig2 = _inv_gap(l1, l2, l3)
     ig3 = _inv_gap(l1, l3, l3)
     k2 = kf * kf
     # ---- increment-magnitude tests: second terms of eq. (14) (normal, m = 2, 3) and eq. (9) (lambda_1)
+    cos1 = R[0, 0]
+    if abs(cos1) < 1e-12:
+        return False
     t2 = 0.0
     t3 = 0.0
     tl = 0.0
@@ -238,66 +342,86 @@ def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_thresh
         t2 += x2 * x2
         t3 += x3 * x3
         tl += xl * xl
-    cos1 = R[0, 0]
-    if abs(cos1) < 1e-12:
-        return False
     tl = np.sqrt(tl) / (k2 * abs(cos1))
     if np.sqrt(t2) + np.sqrt(t3) > normal_threshold or tl > lambda_threshold:
         return False
-    # eigenbasis rotation guard (dimensionless): eqs. (10), (15), (17) assume theta_j ~ 0 between steps
+    # eigenbasis rotation guard (see ROT_MAX): eqs. (10), (15), (17) assume theta_j ~ 0 between steps
     if max(abs(R[1, 2]), abs(R[2, 1]), abs(R[0, 1]), abs(R[0, 2])) > rot_max:
         return False
-    # ---- new-point Jacobian of the normal, eq. (16): J_new = sum_m u_m a_m^T
-    #      a_m = (k-1)/k^2 (c_m u_1 + c_1 u_m) / (lambda_1 - lambda_m)
+    # ---- new-point Jacobian of the normal, eq. (16): J_new = sum_m u_m a_m^T,
+    #      a_m = (k-1)/k^2 (c_m u_1 + c_1 u_m) / (lambda_1 - lambda_m)   (signed c)
     s = (kf - 1.0) / k2
-    Jn = np.zeros((3, 3))
     for a in range(3):
         for b in range(3):
             Jn[a, b] = s * (U1[a, 1] * (c[1] * U1[b, 0] + c[0] * U1[b, 1]) * ig2
                             + U1[a, 2] * (c[2] * U1[b, 0] + c[0] * U1[b, 2]) * ig3)
-    # ---- rescaling of the old Jacobians, eq. (15): J^k_i ~= Q J^{k-1}_i, Q = V^k W (V^{k-1})^T (eq. (38))
+    # ---- rescaling of the old Jacobians, eq. (15): J^k_i ~= Q J^{k-1}_i, Q = V^k W (V^{k-1})^T, W of eq. (38):
     #      W_m = (k-1)/k (lambda_1^{k-1} - lambda_m^{k-1}) / (lambda_1^k - lambda_m^k) (u_m^k.u_m^{k-1})(u_1^{k-1}.u_1^k)
     #      full_rotation keeps the signed in-plane block of R instead of its diagonal (exact to first order
-    #      when u2, u3 rotate in the plane, as they do when lambda_2 ~ lambda_3).
+    #      when u2, u3 turn in the plane, as they do when lambda_2 ~ lambda_3).
     g0_2 = L0[0] - L0[1]
     g0_3 = L0[0] - L0[2]
     sc = (kf - 1.0) / kf * cos1
-    W = np.zeros((3, 3))  # in (new basis row m, old basis column a)
+    for a in range(3):
+        for b in range(3):
+            W[a, b] = 0.0
     if full_rotation:
-        for m in range(1, 3):
-            igm = ig2 if m == 1 else ig3
-            W[m, 1] = sc * R[1, m] * g0_2 * igm
-            W[m, 2] = sc * R[2, m] * g0_3 * igm
+        W[1, 1] = sc * R[1, 1] * g0_2 * ig2
+        W[1, 2] = sc * R[2, 1] * g0_3 * ig2
+        W[2, 1] = sc * R[1, 2] * g0_2 * ig3
+        W[2, 2] = sc * R[2, 2] * g0_3 * ig3
     else:
         W[1, 1] = sc * R[1, 1] * g0_2 * ig2
         W[2, 2] = sc * R[2, 2] * g0_3 * ig3
-    Q = U1 @ W @ U0.T
-    Snn = cov6[0:3, 0:3].copy()
-    Snq = cov6[0:3, 3:6].copy()
-    Sqq = cov6[3:6, 3:6].copy()
-    km1 = kf - 1.0
-    QSnq = Q @ Snq  # old n-q cross term, (k-1)/k scaling applied below
-    new_nn = Q @ Snn @ Q.T + Jn @ cov_p @ Jn.T  # eq. (18) / (20)
-    new_nq = (km1 / kf) * QSnq + (Jn @ cov_p) / kf  # eq. (20)
-    if increment_terms:
-        # second term of eq. (14) for the old points, the same for all i < k: T = -J_new / (k-1);
-        # sum_i J^{k-1}_i S_i = (k-1) Sigma_nq,  sum_i S_i = (k-1)^2 Sigma_qq
-        T = -Jn / km1
-        X = km1 * QSnq @ T.T
-        new_nn += X + X.T + (km1 * km1) * (T @ Sqq @ T.T)
-        new_nq += (km1 * km1 / kf) * (T @ Sqq)
-    new_qq = (km1 / kf) ** 2 * Sqq + cov_p / k2  # eqs. (19), (20)
     for a in range(3):
         for b in range(3):
-            cov6[a, b] = 0.5 * (new_nn[a, b] + new_nn[b, a])
-            cov6[a, 3 + b] = new_nq[a, b]
-            cov6[3 + b, a] = new_nq[a, b]
-            cov6[3 + a, 3 + b] = 0.5 * (new_qq[a, b] + new_qq[b, a])
+            Q[a, b] = (U1[a, 1] * (W[1, 1] * U0[b, 1] + W[1, 2] * U0[b, 2])
+                       + U1[a, 2] * (W[2, 1] * U0[b, 1] + W[2, 2] * U0[b, 2]))
+            Snn[a, b] = cov6[a, b]
+            Snq[a, b] = cov6[a, 3 + b]
+            Sqq[a, b] = cov6[3 + a, 3 + b]
+    km1 = kf - 1.0
+    # eq. (18)/(20): Sigma_nn = Q Snn Q^T + J_new S_p J_new^T ; Sigma_nq = (k-1)/k Q Snq + J_new S_p / k
+    _mm(Q, Snn, X1)
+    _mmt(X1, Q, X2)  # Q Snn Q^T
+    _mm(Jn, cov_p, X1)  # J_new S_p
+    _mmt(X1, Jn, W)  # J_new S_p J_new^T   (W reused)
+    for a in range(3):
+        for b in range(3):
+            cov6[a, b] = X2[a, b] + W[a, b]
+            cov6[a, 3 + b] = X1[a, b] / kf
+    _mm(Q, Snq, X2)  # Q Snq
+    for a in range(3):
+        for b in range(3):
+            cov6[a, 3 + b] += (km1 / kf) * X2[a, b]
+    if increment_terms:
+        # second term of eq. (14) for the old points, the same for all i < k: T = -J_new / (k-1);
+        # sum_i J^{k-1}_i S_i = (k-1) Sigma_nq and sum_i S_i = (k-1)^2 Sigma_qq give, in closed form,
+        # Sigma_nn += (k-1) (Q Snq T^T + T Snq^T Q^T) + (k-1)^2 T Sqq T^T ; Sigma_nq += (k-1)^2/k T Sqq
+        for a in range(3):
+            for b in range(3):
+                T[a, b] = -Jn[a, b] / km1
+        _mmt(X2, T, X1)  # Q Snq T^T
+        _mm(T, Sqq, W)  # T Sqq
+        _mmt(W, T, Q)  # T Sqq T^T  (Q reused)
+        for a in range(3):
+            for b in range(3):
+                cov6[a, b] += km1 * (X1[a, b] + X1[b, a]) + km1 * km1 * Q[a, b]
+                cov6[a, 3 + b] += (km1 * km1 / kf) * W[a, b]
+    f = (km1 / kf) ** 2
+    for a in range(3):
+        for b in range(3):
+            cov6[3 + b, a] = cov6[a, 3 + b]
+            cov6[3 + a, 3 + b] = f * Sqq[a, b] + cov_p[a, b] / k2  # eqs. (19), (20)
+    for a in range(3):
+        for b in range(a + 1, 3):
+            m_ = 0.5 * (cov6[a, b] + cov6[b, a])
+            cov6[a, b] = m_
+            cov6[b, a] = m_
     # ---- eigenvalues, eq. (17) with the new-point Jacobian of eq. (12) (signed):
     #      J_lambda_j = (k-1) / (k^2 cos theta_j) [ (Delta.u_j^{k-1}) u_j^k + (Delta.u_j^k) u_j^{k-1} ]
     for j in range(3):
         cj = R[j, j]
-        jl = np.empty(3)
         if abs(cj) > 0.5:
             for a in range(3):
                 jl[a] = s / cj * (c0[j] * U1[a, j] + c[j] * U0[a, j])
@@ -306,9 +430,8 @@ def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_thresh
                 jl[a] = 2.0 * s * c[j] * U1[a, j]
         v = 0.0
         for a in range(3):
-            for b in range(3):
-                v += jl[a] * cov_p[a, b] * jl[b]
-        eigvar[j] = (km1 / kf) ** 2 * eigvar[j] + v  # eq. (17)
+            v += jl[a] * (cov_p[a, 0] * jl[0] + cov_p[a, 1] * jl[1] + cov_p[a, 2] * jl[2])
+        eigvar[j] = f * eigvar[j] + v  # eq. (17)
     return True
 
 
