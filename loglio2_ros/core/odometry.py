@@ -221,7 +221,7 @@ class Pipeline:
                             n_rings=cfg.preprocess.scan_line, n_cols=cfg.preprocess.Horizon_SCAN,
                             compute_normals=cfg.normal.compute_normal, max_range=cfg.preprocess.max_range)
         for k, v in ps.counters.items():
-            if k in ("nan_points", "blind_points", "no_normal_points", "range_points", "ring_dropped"):
+            if k in ("nan_points", "blind_points", "far_points", "bad_ring_points", "filtered_points", "no_normal_points"):
                 self.counters[k] += int(v)
         if ps.counters.get("derived_rings"):
             self._warn_once("rings", "cloud has no ring field: rings derived from elevation angles")
