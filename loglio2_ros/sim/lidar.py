@@ -183,6 +183,7 @@ def _cast_scan(origins, rots, dirs, ptype, pdata, bc, br, rough, waves, max_rang
     C, R = dirs.shape[0], dirs.shape[1]
     P = ptype.shape[0]
     cand = np.empty(P, np.int64)
+    near = np.empty(P)        # lower bound of the range to each candidate (horizontal gap)
     wd = np.empty((R, 3))
     for c in range(C):
         o = origins[c]
@@ -215,18 +216,27 @@ def _cast_scan(origins, rots, dirs, ptype, pdata, bc, br, rough, waves, max_rang
                 continue
             if dist <= br[i] + 1e-6 or spread >= np.pi:
                 cand[nc] = i
+                near[nc] = 0.0
                 nc += 1
                 continue
             half = np.arcsin(min(1.0, br[i] / dist))
             if abs(_wrap(np.arctan2(ddy, ddx) - az0)) <= spread + half + 1e-9:
                 cand[nc] = i
+                near[nc] = dist - br[i]
                 nc += 1
+        # nearest first: a ray cannot hit a primitive closer than its horizontal gap, so the
+        # search along a ray stops once that gap exceeds the best hit
+        order = np.argsort(near[:nc])
+        cs = cand[:nc][order]
+        ns = near[:nc][order]
         for r in range(R):
             dx, dy, dz = wd[r, 0], wd[r, 1], wd[r, 2]
             best, bi = max_range + 1.0, -1
             bnx, bny, bnz = 0.0, 0.0, 0.0
             for j in range(nc):
-                i = cand[j]
+                if ns[j] > best:
+                    break
+                i = cs[j]
                 t = ptype[i]
                 if t == QUAD:
                     th, nx, ny, nz = _hit_quad(pdata[i], o, dx, dy, dz)
