@@ -39,6 +39,7 @@ _NODE_FIELDS = (
     ("cov6", (6, 6), np.float64, 0.0),
     ("eigvar", (3,), np.float64, 0.0),
     ("flags", (K.N_FLAGS,), np.uint8, 0),
+    ("pending", (), np.int64, 0),
 )
 
 
@@ -56,15 +57,19 @@ class Association(NamedTuple):
 class VoxelMap:
     """Probabilistic adaptive voxel map (root hash + octree) with LUFA-driven plane updates.
 
-    mode: "lufa" (LOG-LIO2 policy of §VI-C) or "rigorous" (recompute every voxel that received
-    points, once per update batch, like PV-LIO / LOG2-i).
+    mode: "lufa" (LOG-LIO2 policy of §VI-C) or "rigorous" (rigorous recompute of every voxel that
+    received points, once per update batch, like PV-LIO / LOG2-i).
+    update_size_threshold: wherever the rigorous form applies (below n_min, rigorous mode) a fitted
+    voxel is recomputed once more than this many points are pending (reference: 5, i.e. every 6th
+    point, at most once per batch); 0 recomputes after every batch that brought a point.
     check_normal: in `associate`, reject planes whose oriented normal faces away from `sensor_pos`.
     """
 
     def __init__(self, voxel_size=1.6, max_layer=3, layer_point_size=(5, 5, 5, 5, 5),
                  plannar_threshold=0.01, max_points_size=1000, n_min=200, n_ctn=100,
                  lambda_threshold=1e-3, normal_threshold=1e-3, det_range=100.0, mode="lufa",
-                 check_normal=True, sigma_num=3.0, inplane_k=3.0, sort_by_variance=True,
+                 check_normal=True, sigma_num=3.0, inplane_k=3.0, sort_by_variance=False,
+                 update_size_threshold=5,
                  prune_step=None, initial_nodes=4096, initial_chunks=4096):
         if voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
@@ -101,6 +106,10 @@ class VoxelMap:
         self._ip[K.I_N_MIN] = self.n_min
         self._ip[K.I_N_CTN] = self.n_ctn
         self._ip[K.I_MODE] = 0 if mode == "lufa" else 1
+        if update_size_threshold < 0:
+            raise ValueError("update_size_threshold must be >= 0")
+        self.update_size_threshold = int(update_size_threshold)
+        self._ip[K.I_REFIT] = self.update_size_threshold
         self._fp = np.zeros(K.N_FP)
         self._fp[K.P_VOXEL] = self.voxel_size
         self._fp[K.P_PLANAR] = self.plannar_threshold
@@ -116,11 +125,15 @@ class VoxelMap:
 
         self._meta = np.zeros(K.N_META, dtype=np.int64)
         self._nodes = {}
-        self._alloc_nodes(max(int(initial_nodes), 64))
+        self._alloc_nodes(max(int(initial_nodes), 16))
         self._alloc_chunks(max(int(initial_chunks), self._dirty_chunk_margin + 8))
         self._dict = Dict.empty(key_type=types.int64, value_type=types.int64)
         self._buf_p = np.empty((self.max_points_size, 3))
         self._buf_c = np.empty((self.max_points_size, 3, 3))
+        self._views_buf = np.empty((0, 3))
+        self._order_buf = np.empty(0, dtype=np.int64)
+        self._no_normals = np.zeros((1, 3))
+        self._no_sensor = np.zeros(3)
         self._last_prune = None
         self._n_inserted = 0
         self._n_nonfinite = 0
@@ -187,30 +200,6 @@ class VoxelMap:
             raise ValueError(f"covs_w must be (N, 3, 3) matching points, got {c.shape}")
         return p, c
 
-    def _views(self, p, normals_w, sensor_pos):
-        """Per-point orientation hint: unit Ring-FALS normal where given and finite, else the unit ray
-        to the sensor, else zero (no orientation information)."""
-        v = np.zeros_like(p)
-        have = np.zeros(p.shape[0], dtype=bool)
-        if normals_w is not None:
-            nw = np.asarray(normals_w, dtype=np.float64)
-            if nw.shape != p.shape:
-                raise ValueError(f"normals_w must be (N, 3) like points, got {nw.shape}")
-            nrm = np.linalg.norm(nw, axis=1)
-            have = np.isfinite(nrm) & (nrm > 1e-9)
-            v[have] = nw[have] / nrm[have, None]
-        if sensor_pos is not None:
-            s = np.asarray(sensor_pos, dtype=np.float64).reshape(3)
-            miss = ~have
-            if np.any(miss):
-                d = s[None, :] - p[miss]
-                dn = np.linalg.norm(d, axis=1)
-                ok = dn > 1e-9
-                vv = np.zeros_like(d)
-                vv[ok] = d[ok] / dn[ok, None]
-                v[miss] = vv
-        return v
-
     # ------------------------------------------------------------------ public API
     def update(self, points_w, covs_w, normals_w=None, sensor_pos=None):
         """Insert a batch of world points with world covariances (and optional world Ring-FALS normals).
@@ -220,17 +209,28 @@ class VoxelMap:
         """
         p, c = self._check_points(points_w, covs_w)
         before = self._meta.copy()
-        finite = np.isfinite(p).all(axis=1) & np.isfinite(c.reshape(-1, 9)).all(axis=1)
-        n_bad = int(p.shape[0] - finite.sum())
+        N = p.shape[0]
+        if self._views_buf.shape[0] < N:
+            cap = max(N, 2 * self._views_buf.shape[0])
+            self._views_buf = np.empty((cap, 3))
+            self._order_buf = np.empty(cap, dtype=np.int64)
+        views = self._views_buf[:N]
+        use_normals = normals_w is not None
+        if use_normals:
+            nw = np.ascontiguousarray(normals_w, dtype=np.float64)
+            if nw.shape != p.shape:
+                raise ValueError(f"normals_w must be (N, 3) like points, got {nw.shape}")
+        else:
+            nw = self._no_normals
+        use_sensor = sensor_pos is not None
+        sensor = (np.asarray(sensor_pos, dtype=np.float64).reshape(3) if use_sensor else self._no_sensor)
+        n_ok = K.prepare_batch(p, c, nw, use_normals, sensor, use_sensor, self.sort_by_variance,
+                               self.voxel_size, views, self._order_buf)
+        order = self._order_buf[:n_ok]
+        n_bad = N - n_ok
         if n_bad:
             self._n_nonfinite += n_bad
             log.debug("voxel map update: %d non-finite points dropped", n_bad)
-        views = self._views(p, normals_w, sensor_pos)
-        idx = np.flatnonzero(finite)
-        if self.sort_by_variance and idx.size:
-            tr = c[idx, 0, 0] + c[idx, 1, 1] + c[idx, 2, 2]
-            idx = idx[np.argsort(tr, kind="stable")]      # most certain points first (reference)
-        order = idx.astype(np.int64)
         t = 0
         n = order.shape[0]
         while t < n:
@@ -279,9 +279,6 @@ class VoxelMap:
                   else np.zeros(3))
         K.associate_kernel(self._S, self._dict, self._fp, self._ip, p, c, use_sensor, sensor,
                            valid, normal, center, residual, sigma2, plane_cov)
-        bad = ~(np.isfinite(p).all(axis=1))
-        if bad.any():
-            valid[bad] = False
         return Association(valid, normal, center, residual, sigma2, plane_cov)
 
     def prune(self, position, force=False):
@@ -352,7 +349,8 @@ class VoxelMap:
 
     # ------------------------------------------------------------------ introspection (tests, tools)
     def planes(self):
-        """All current planes as arrays (id, normal, center, evals, cov6, count, layer); no flag changes."""
+        """All current planes as arrays (id, normal, center, evals, cov6, eigvar, count, layer, lufa_run =
+        LUFA steps since the last rigorous recompute, voxel_center); does not touch the export flags."""
         f = self._nodes["flags"]
         hwm = int(self._meta[K.M_NODE_HWM])
         sel = np.flatnonzero((f[:hwm, K.F_ALIVE] == 1) & (f[:hwm, K.F_FITTED] == 1)
@@ -362,6 +360,7 @@ class VoxelMap:
                 "center": nd["center"][sel].copy(), "evals": nd["evals"][sel].copy(),
                 "cov6": nd["cov6"][sel].copy(), "eigvar": nd["eigvar"][sel].copy(),
                 "count": nd["count"][sel].copy(), "layer": nd["layer"][sel].copy(),
+                "lufa_run": nd["lufa"][sel].copy(),
                 "voxel_center": nd["vcenter"][sel].copy()}
 
     def __len__(self):

@@ -98,7 +98,8 @@ I_N_MAX = 1
 I_N_MIN = 2
 I_N_CTN = 3
 I_MODE = 4          # 0 lufa, 1 rigorous
-N_IP = 5
+I_REFIT = 5         # rigorous refit once more than this many points are pending (reference: 5)
+N_IP = 6
 # float params
 P_VOXEL = 0
 P_PLANAR = 1
@@ -141,7 +142,7 @@ def unpack_key(key):
 @njit(cache=True, nogil=True)
 def _alloc_node(S, meta, free_nodes, layer, cx, cy, cz):
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
     if meta[M_NODE_FREE] > 0:
         meta[M_NODE_FREE] -= 1
         i = free_nodes[meta[M_NODE_FREE]]
@@ -160,6 +161,7 @@ def _alloc_node(S, meta, free_nodes, layer, cx, cy, cz):
     n_head[i] = -1
     n_tail[i] = -1
     n_lufa[i] = 0
+    n_pending[i] = 0
     n_uid[i] = meta[M_UID]
     meta[M_UID] += 1
     n_key[i] = -1
@@ -264,6 +266,78 @@ def _orient_plane(S, node):
 
 
 # --------------------------------------------------------------------------------------------
+# update phase 0: validity, orientation hints, insertion order
+
+@njit(cache=True, nogil=True)
+def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, sort_variance, voxel_size,
+                  views, order):
+    """Finite points only; view vector = unit Ring-FALS normal where given, else unit ray to the
+    sensor, else 0. Insertion order: grouped by root voxel (memory locality), and within a voxel by
+    trace of the covariance, most certain first (reference var_contrast) when sort_variance.
+    Returns the number of points kept (their indices in order[:n])."""
+    N = points.shape[0]
+    tr = np.empty(N)
+    keys = np.empty(N, dtype=np.int64)
+    n = 0
+    for i in range(N):
+        ok = True
+        for a in range(3):
+            if not np.isfinite(points[i, a]):
+                ok = False
+            for b in range(3):
+                if not np.isfinite(covs[i, a, b]):
+                    ok = False
+        if not ok:
+            continue
+        v0 = 0.0
+        v1 = 0.0
+        v2 = 0.0
+        got = False
+        if use_normals:
+            v0 = normals[i, 0]
+            v1 = normals[i, 1]
+            v2 = normals[i, 2]
+            nn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            if np.isfinite(nn) and nn > 1e-9:
+                v0 /= nn
+                v1 /= nn
+                v2 /= nn
+                got = True
+        if not got:
+            v0 = 0.0
+            v1 = 0.0
+            v2 = 0.0
+            if use_sensor:
+                v0 = sensor[0] - points[i, 0]
+                v1 = sensor[1] - points[i, 1]
+                v2 = sensor[2] - points[i, 2]
+                nn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+                if nn > 1e-9:
+                    v0 /= nn
+                    v1 /= nn
+                    v2 /= nn
+        views[i, 0] = v0
+        views[i, 1] = v1
+        views[i, 2] = v2
+        order[n] = i
+        tr[n] = covs[i, 0, 0] + covs[i, 1, 1] + covs[i, 2, 2]
+        keys[n] = pack_key(root_index(points[i, 0], voxel_size), root_index(points[i, 1], voxel_size),
+                           root_index(points[i, 2], voxel_size))
+        n += 1
+    if n > 1:
+        tmp = order[:n].copy()
+        kk = keys[:n]
+        if sort_variance:
+            idx = np.argsort(tr[:n], kind="mergesort")
+            kk = kk[idx]
+            tmp = tmp[idx]
+        idx2 = np.argsort(kk, kind="mergesort")      # stable: keeps the variance order per voxel
+        for j in range(n):
+            order[j] = tmp[idx2[j]]
+    return n
+
+
+# --------------------------------------------------------------------------------------------
 # update phase 1: route points to leaves (O(1) per point; rigorous fits deferred to phase 2)
 
 @njit(cache=True, nogil=True)
@@ -275,7 +349,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
     so that the caller can grow the storage and resume.
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
     NC = n_layer.shape[0]
     CC = C[0].shape[0]
     vs = fp[P_VOXEL]
@@ -284,6 +358,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
     n_min = ip[I_N_MIN]
     n_ctn = ip[I_N_CTN]
     rigorous_mode = ip[I_MODE] == 1
+    refit = ip[I_REFIT]
     planar_thr = fp[P_PLANAR]
     N = order.shape[0]
     for t in range(start, N):
@@ -292,7 +367,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         if free_n < node_margin or free_c < chunk_margin:
             return t
         i = order[t]
-        p = points[i]
+        p = points[i]          # finite (prepare_batch)
         kx = root_index(p[0], vs)
         ky = root_index(p[1], vs)
         kz = root_index(p[2], vs)
@@ -340,13 +415,22 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
             if k > lps[n_layer[node]]:
                 _mark_dirty(S, meta, dirty, node)   # first plane fit
             continue
-        if k >= n_max or rigorous_mode or k <= n_min:
-            _mark_dirty(S, meta, dirty, node)       # rigorous below n_min, at n_max, or mode
+        n_pending[node] += 1
+        if k >= n_max:
+            _mark_dirty(S, meta, dirty, node)       # n_max: last rigorous update, then frozen
+            continue
+        if rigorous_mode or k <= n_min:
+            if n_pending[node] > refit:             # rigorous below n_min / rigorous mode
+                _mark_dirty(S, meta, dirty, node)
+            continue
+        if n_pending[node] > 1:
+            _mark_dirty(S, meta, dirty, node)       # statistics lack earlier points: rigorous first
             continue
         if n_state[node] == PLANE and n_lufa[node] >= n_ctn:
             meta[M_CTN_FORCED] += 1
             _mark_dirty(S, meta, dirty, node)       # error accumulation bound (§VI-C 2)
             continue
+        n_pending[node] = 0
         ok = plane_lufa_step_nb(k, p_center[node], p_A[node], p_evals[node], p_evecs[node],
                                 p_cov[node], p_eigvar[node], p, covs[i],
                                 fp[P_LAMBDA_THR], fp[P_NORMAL_THR])
@@ -395,7 +479,7 @@ def _gather(S, C, node, buf_p, buf_c):
 def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, node):
     """Cut a non-planar voxel into its 8 children, routing every buffered point (anchors §7.11)."""
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
     c_next, c_pts, c_cov, c_view = C
     vs = fp[P_VOXEL]
     n_max = ip[I_N_MAX]
@@ -447,7 +531,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
     Returns False (resumable) when the free capacity falls below the margin needed by one split.
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
     NC = n_layer.shape[0]
     CC = C[0].shape[0]
     max_layer = ip[I_MAX_LAYER]
@@ -472,6 +556,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
         meta[M_RIGOROUS] += 1
         n_flags[node, F_FITTED] = 1
         n_lufa[node] = 0
+        n_pending[node] = 0
         if p_evals[node, 0] < planar_thr:
             n_state[node] = PLANE
             _orient_plane(S, node)
@@ -588,9 +673,11 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
     for i in range(N):
         p = points[i]
         valid[i] = False
-        for a in range(3):
-            k[a] = root_index(p[a], vs)
-        key = pack_key(k[0], k[1], k[2])
+        key = np.int64(-1)
+        if np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2]):
+            for a in range(3):
+                k[a] = root_index(p[a], vs)
+            key = pack_key(k[0], k[1], k[2])
         best = -1
         r = 0.0
         s2 = 0.0
