@@ -339,3 +339,23 @@ def test_write_recording_round_trip(tmp_path, storage, lidar):
     np.testing.assert_allclose(gt.xyz, rec.gt[1], atol=1e-8)
     cfg = Config.from_yaml(paths["params"])
     assert cfg.preprocess.Horizon_SCAN == 256 and cfg.mapping.extrinsic_T == pytest.approx(list(rec.extrinsic[1]))
+
+
+def test_write_recording_refuses_then_overwrites(tmp_path):
+    if importlib.util.find_spec("loglio2_ros.io.bags") is None:
+        pytest.skip("loglio2_ros.io.bags not available yet")
+    from loglio2_ros.io.bags import BagError, open_bag
+
+    a = generate("indoor", 1, 0.2, lidar="vlp16", n_cols=64)
+    b = generate("indoor", 1, 0.3, lidar="vlp16", n_cols=64)
+    write_recording(a, tmp_path)
+    with pytest.raises(BagError):
+        write_recording(b, tmp_path)
+    paths = write_recording(b, tmp_path, overwrite=True)
+    with open_bag(paths["bag"]) as bag:
+        n = sum(1 for kind, _ in bag.records("/velodyne_points", "/imu/data") if kind == "scan")
+    assert n == len(b.scans) == 3
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "bag").mkdir()   # not a bag: never deleted
+    with pytest.raises(FileExistsError):
+        write_recording(b, tmp_path / "other", overwrite=True)

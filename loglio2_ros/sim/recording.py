@@ -198,20 +198,36 @@ def params_yaml(params: dict, node="/**") -> str:
     return yaml.safe_dump({node: {"ros__parameters": nested}}, sort_keys=False, default_flow_style=None)
 
 
-def write_recording(rec: Recording, out_dir, storage="mcap") -> dict:
+def _remove_old_bag(bag: Path) -> None:
+    """Delete a previous output bag at `bag` (a ROS 2 bag directory or a ROS 1 file) only."""
+    import shutil
+
+    if bag.is_dir():
+        if not (bag / "metadata.yaml").exists():
+            raise FileExistsError(f"{bag} exists and is not a ROS 2 bag directory; not overwriting it")
+        shutil.rmtree(bag)
+    elif bag.exists():
+        bag.unlink()
+
+
+def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) -> dict:
     """Write out_dir/bag (ROS 2 bag dir, or bag.bag for ros1), groundtruth.tum, params.yaml.
 
     Messages are written in arrival order: a sweep when its last column has fired (bag time =
-    stamp + period, header stamp = scan start), IMU samples at their stamps.
-    Returns dict(bag=Path, groundtruth=Path, params=Path).
+    stamp + period, header stamp = scan start), IMU samples at their stamps. An existing bag is
+    an error unless overwrite=True. Returns dict(bag=Path, groundtruth=Path, params=Path).
     """
     from ..io.bags import BagWriter, imu_message, pointcloud_message
     from ..io.pointcloud import cloud_array
     from ..io.trajectory import write_tum
 
+    if storage not in ("mcap", "sqlite3", "ros1"):
+        raise ValueError(f"unknown storage {storage!r}; use mcap, sqlite3 or ros1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bag = out / ("bag.bag" if storage == "ros1" else "bag")
+    if overwrite:
+        _remove_old_bag(bag)
     layout = rec.meta.get("layout", "velodyne")
     lid_topic = rec.params["common.lid_topic"]
     imu_topic = rec.params["common.imu_topic"]
@@ -243,7 +259,8 @@ def run_cli(args) -> int:
     rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=getattr(args, "lidar", "hdl32"),
                    imu_in_g=bool(getattr(args, "imu_in_g", False)))
     t_gen = time.perf_counter() - t0
-    paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"))
+    paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"),
+                            overwrite=bool(getattr(args, "overwrite", False)))
     wall = time.perf_counter() - t0
     m = rec.meta
     pts = np.array([len(s) for s in rec.scans])
