@@ -384,3 +384,16 @@ def test_node_stops_promptly_while_idle(ros_context):
     th.start()
     th.join(2.0)
     assert not th.is_alive() and not node._worker.is_alive()
+
+
+def test_rviz_config_shows_the_node_outputs():
+    import yaml
+    from pathlib import Path
+
+    doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "loglio2.rviz").read_text())
+    vm = doc["Visualization Manager"]
+    assert vm["Global Options"]["Fixed Frame"] == "camera_init"
+    topics = {d["Class"]: d["Topic"]["Value"] for d in vm["Displays"] if "Topic" in d}
+    assert topics == {"rviz_default_plugins/PointCloud2": "/cloud_registered",
+                      "rviz_default_plugins/MarkerArray": "/planes", "rviz_default_plugins/Path": "/path",
+                      "rviz_default_plugins/Odometry": "/Odometry"}

@@ -47,15 +47,15 @@ class NodeReplay:
     """
 
     def __init__(self, cfg, rate: Optional[float] = None, record: Optional[str] = None,
-                 domain_id: Optional[int] = None, node_name: str = "loglio2_odom",
-                 on_odometry=None):
+                 domain_id: Optional[int] = None, node_name: str = "loglio2_odom"):
         self.cfg = cfg
         self.rate = rate
         self.record = record
         self.domain_id = domain_id
         self.node_name = node_name
-        self.on_odometry = on_odometry  # optional callback(t_stamp, receive_monotonic) for latency measurements
         self.odometry: List[Tuple[float, np.ndarray, np.ndarray]] = []
+        self.odometry_rx: List[float] = []  # time.monotonic() at which each /Odometry arrived
+        self.scan_publish: List[Tuple[float, float]] = []  # (header stamp s, time.monotonic() at publish)
         self.stats: Dict[str, int] = {"scans_published": 0, "imu_published": 0, "clock_published": 0,
                                       "scans_not_handled": 0, "imu_not_received": 0, "record_errors": 0}
         self._writer = None
@@ -182,8 +182,7 @@ class NodeReplay:
         msg = deserialize_message(bytes(raw), Odometry)
         t, xyz, q = odometry_to_tum_row(msg)
         self.odometry.append((t, xyz, q))
-        if self.on_odometry is not None:
-            self.on_odometry(t, t_rx)
+        self.odometry_rx.append(t_rx)
         if self._writer is not None:
             try:
                 t_ns = stamp_ns(t)
@@ -224,8 +223,15 @@ class NodeReplay:
             self._wait_imu_received(5.0)
 
     def _publish_scan(self, raw: bytes) -> None:
+        from loglio2_ros.ros.messages import cdr_header_stamp
+
         if self.rate is None:
             self._wait_imu_received(5.0)
+        try:
+            stamp = cdr_header_stamp(raw)
+        except ValueError:
+            stamp = math.nan
+        self.scan_publish.append((stamp, time.monotonic()))
         self.pub_cloud.publish(raw)
         self.stats["scans_published"] += 1
         if self.rate is None and not self.node.wait_handled(self.stats["scans_published"], HANDLE_TIMEOUT_S):
@@ -296,6 +302,20 @@ class NodeReplay:
         while time.monotonic() < deadline and len(self.odometry) < node.counters["results_published"]:
             time.sleep(0.01)
         time.sleep(0.05)  # the last /path, /planes, /cloud_registered messages
+
+    def latencies(self) -> np.ndarray:
+        """Seconds from a cloud's publication to the /Odometry of that scan (matched by stamp: the odometry
+        of a scan is stamped at its end, after the header stamp of its own cloud and before the next)."""
+        if not self.scan_publish or not self.odometry:
+            return np.zeros(0)
+        st = np.array([s for s, _ in self.scan_publish])
+        tp = np.array([t for _, t in self.scan_publish])
+        out = []
+        for (t_odo, _, _), t_rx in zip(self.odometry, self.odometry_rx):
+            i = int(np.searchsorted(st, t_odo - 1e-6, side="right")) - 1  # the latest scan that started before
+            if 0 <= i < len(st):
+                out.append(t_rx - tp[i])
+        return np.asarray(out)
 
     def drop_counts(self) -> Dict[str, int]:
         """Scans that were published but not turned into a pipeline input, by cause."""
