@@ -51,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_args(p, duration=30.0)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default="mcap")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
 
     p = sub.add_parser("replay", help="run a recording through the pipeline (--offline) or through the ROS 2 node")
     p.add_argument("bag", help="ROS 2 bag directory (sqlite3/mcap) or ROS 1 .bag")

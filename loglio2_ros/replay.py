@@ -271,7 +271,7 @@ def run_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=args.lidar, imu_in_g=args.imu_in_g)
-    paths = write_recording(rec, out, storage="mcap")
+    paths = write_recording(rec, out, storage="mcap", overwrite=True)
     print(f"simulated {args.scene} ({args.lidar}, {args.duration:.0f} s, seed {args.seed}) in "
           f"{time.perf_counter() - t0:.1f} s -> {paths['bag']}")
     cfg = Config.from_yaml(paths["params"], overrides={"odometry.mode": args.mode})

@@ -172,21 +172,75 @@ def point_covariance_s2(points, sigma_d, sigma_omega):
 
 
 @njit(cache=True, nogil=True)
+def _sandwich_add(A, S, out):
+    """out += A S A^T for 3x3 A, S (explicit loops: no BLAS call per point)."""
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                ark = A[r, k]
+                if ark != 0.0:
+                    t = 0.0
+                    for m in range(3):
+                        t += S[k, m] * A[c, m]
+                    acc += ark * t
+            out[r, c] += acc
+
+
+@njit(cache=True, nogil=True)
+def _skew_into(v, K):
+    K[0, 0] = 0.0
+    K[0, 1] = -v[2]
+    K[0, 2] = v[1]
+    K[1, 0] = v[2]
+    K[1, 1] = 0.0
+    K[1, 2] = -v[0]
+    K[2, 0] = -v[1]
+    K[2, 1] = v[0]
+    K[2, 2] = 0.0
+
+
+@njit(cache=True, nogil=True)
 def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_pos_LI, bug):
+    # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
+    # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
+    # computed as R_wl (Sigma_L + [p_L]x P_RLI [p_L]x^T) R_wl^T + R P_tLI R^T + [R p_b]x (R P_R R^T) [R p_b]x^T + P_p
     n = points_l.shape[0]
     out = np.empty((n, 3, 3))
+    R_wl = R @ R_LI
+    P_rot_w = R @ P_rot @ R.T
+    base = R @ P_pos_LI @ R.T + P_pos
+    has_ext = np.any(P_rot_LI != 0.0)
+    K = np.empty((3, 3))
+    S = np.empty((3, 3))
+    pl = np.empty(3)
+    pw = np.empty(3)
     for i in range(n):
-        pl = points_l[i].copy()
+        for a in range(3):
+            pl[a] = points_l[i, a]
         if bug:  # reference: prepareMapping passes the world point as p_L
-            pl = R @ (R_LI @ points_l[i] + t_LI) + p
-        pb = R_LI @ pl + t_LI
-        Kl = skew(pl)
-        Kb = skew(pb)
-        # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
-        # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
-        Mb = Kl @ P_rot_LI @ Kl.T
-        Sb = R_LI @ (covs_l[i] + Mb) @ R_LI.T + P_pos_LI
-        out[i] = R @ (Sb + Kb @ P_rot @ Kb.T) @ R.T + P_pos
+            pb0 = R_LI @ points_l[i] + t_LI
+            pw0 = R @ pb0 + p
+            for a in range(3):
+                pl[a] = pw0[a]
+        for a in range(3):  # R p_b = R_wl p_L + R t_LI
+            acc = 0.0
+            for b in range(3):
+                acc += R_wl[a, b] * pl[b] + R[a, b] * t_LI[b]
+            pw[a] = acc
+        for a in range(3):
+            for b in range(3):
+                S[a, b] = covs_l[i, a, b]
+        if has_ext:
+            _skew_into(pl, K)
+            _sandwich_add(K, P_rot_LI, S)
+        o = out[i]
+        for a in range(3):
+            for b in range(3):
+                o[a, b] = base[a, b]
+        _sandwich_add(R_wl, S, o)
+        _skew_into(pw, K)
+        _sandwich_add(K, P_rot_w, o)
     return out
 
 
