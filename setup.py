@@ -39,7 +39,7 @@ setup(
     ],
     extras_require={
         "ros": ROS_WHEELS,
-        "test": ["pytest>=7", "pytest-timeout>=2.1"],
+        "test": ["pytest>=7", "pytest-timeout>=2.1", "wheel"],  # wheel: the pip-layout test builds offline
         "bench": ["kiss-icp", "rko-lio", "genz-lio", "evo"],
     },
     zip_safe=True,

@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override any parameter, e.g. --set mapping.voxel_size=1.0 (repeatable)")
     p.add_argument("--record", help="(node replay) write the node's outputs into this bag (.mcap)")
     p.add_argument("--rate", type=float, help="(node replay) paced replay at R x real time with /clock")
+    p.add_argument("--domain-id", dest="domain_id", type=int,
+                   help="(node replay) ROS domain id of the in-process graph (default: ROS_DOMAIN_ID or 0)")
     p.add_argument("--no-progress", dest="no_progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("eval", help="ATE / relative drift of an estimate against ground truth (TUM files)")
