@@ -71,7 +71,7 @@ def pip_prefix(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pip")
     src = _copy_source(tmp)
     prefix = tmp / "prefix"
-    cmd = [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-compile",
+    cmd = [sys.executable, "-m", "pip", "install", "--no-deps", "--ignore-installed", "--no-build-isolation", "--no-compile",
            "--disable-pip-version-check", "--no-index", "--prefix", str(prefix), "."]
     r = subprocess.run(cmd, cwd=src, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
