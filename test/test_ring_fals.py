@@ -235,3 +235,17 @@ def test_bad_arguments():
     with pytest.raises(ValueError):
         estimate_normals(np.zeros((3, 3)), np.zeros(3, int), N_RINGS, N_COLS, window=4)
     assert estimate_normals(np.zeros((0, 3)), np.zeros(0, int), N_RINGS, N_COLS).shape == (0, 3)
+
+
+def test_select_gives_the_same_normals_as_the_full_image():
+    """Median only at the requested pixels == full median filter then indexing."""
+    from loglio2_ros.sim import generate
+
+    s = generate("street", seed=7, duration=0.2, lidar="hdl32", n_cols=900).scans[1]
+    sel = np.arange(3, len(s), 4)
+    full = estimate_normals(s.points, s.ring, 32, 900)[sel]
+    part = estimate_normals(s.points, s.ring, 32, 900, select=sel)
+    assert part.shape == (len(sel), 3)
+    assert np.array_equal(np.isnan(full), np.isnan(part))
+    assert np.nanmax(np.abs(full - part)) == 0.0
+    assert np.isfinite(part[:, 0]).mean() > 0.8

@@ -178,7 +178,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
 
     if compute_normals and n > counters["nan_points"]:
         # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
-        normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median)[sel]
+        normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
     else:
         normals = np.full((sel.size, 3), np.nan)
     counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))

@@ -359,6 +359,66 @@ def _median25(a):
 
 
 @njit(cache=True, nogil=True)
+def _median_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
+    """Median normal of pixel (r, c) into out[i] (see `_median_filter`)."""
+    R = nrm.shape[0]
+    C = nrm.shape[1]
+    if not np.isfinite(nrm[r, c, 0]):
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+        return
+    cnt = 0
+    for dr in range(-half, half + 1):
+        rr = r + dr
+        if rr < 0 or rr >= R:
+            continue
+        for dc in range(-half, half + 1):
+            cc = c + dc
+            if cc < 0:
+                cc += C
+            elif cc >= C:
+                cc -= C
+            x = nrm[rr, cc, 0]
+            if np.isfinite(x):
+                buf0[cnt] = x
+                buf1[cnt] = nrm[rr, cc, 1]
+                buf2[cnt] = nrm[rr, cc, 2]
+                cnt += 1
+    if cnt % 2 == 0:
+        buf0[cnt] = nrm[r, c, 0]
+        buf1[cnt] = nrm[r, c, 1]
+        buf2[cnt] = nrm[r, c, 2]
+        cnt += 1
+    if half == 2:
+        pad = 25 - cnt  # even
+        for q in range(pad // 2):
+            buf0[cnt + q] = -2.0
+            buf1[cnt + q] = -2.0
+            buf2[cnt + q] = -2.0
+            buf0[cnt + pad // 2 + q] = 2.0
+            buf1[cnt + pad // 2 + q] = 2.0
+            buf2[cnt + pad // 2 + q] = 2.0
+        m0 = _median25(buf0)
+        m1 = _median25(buf1)
+        m2 = _median25(buf2)
+    else:
+        k = (cnt - 1) // 2
+        m0 = _select(buf0, cnt, k)
+        m1 = _select(buf1, cnt, k)
+        m2 = _select(buf2, cnt, k)
+    s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    if s < 1e-6:
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+    else:
+        out[i, 0] = m0 / s
+        out[i, 1] = m1 / s
+        out[i, 2] = m2 / s
+
+
+@njit(cache=True, nogil=True)
 def _median_filter(nrm, half, out):
     """Per-channel median over the valid normals of the (2 half + 1)^2 window, then renormalise.
 
@@ -373,61 +433,30 @@ def _median_filter(nrm, half, out):
     buf0 = np.empty(w * w)
     buf1 = np.empty(w * w)
     buf2 = np.empty(w * w)
+    flat = out.reshape(R * C, 3)
     for r in range(R):
         for c in range(C):
-            if not np.isfinite(nrm[r, c, 0]):
-                out[r, c, 0] = np.nan
-                out[r, c, 1] = np.nan
-                out[r, c, 2] = np.nan
-                continue
-            cnt = 0
-            for dr in range(-half, half + 1):
-                rr = r + dr
-                if rr < 0 or rr >= R:
-                    continue
-                for dc in range(-half, half + 1):
-                    cc = c + dc
-                    if cc < 0:
-                        cc += C
-                    elif cc >= C:
-                        cc -= C
-                    x = nrm[rr, cc, 0]
-                    if np.isfinite(x):
-                        buf0[cnt] = x
-                        buf1[cnt] = nrm[rr, cc, 1]
-                        buf2[cnt] = nrm[rr, cc, 2]
-                        cnt += 1
-            if cnt % 2 == 0:
-                buf0[cnt] = nrm[r, c, 0]
-                buf1[cnt] = nrm[r, c, 1]
-                buf2[cnt] = nrm[r, c, 2]
-                cnt += 1
-            if half == 2:
-                pad = 25 - cnt  # even
-                for q in range(pad // 2):
-                    buf0[cnt + q] = -2.0
-                    buf1[cnt + q] = -2.0
-                    buf2[cnt + q] = -2.0
-                    buf0[cnt + pad // 2 + q] = 2.0
-                    buf1[cnt + pad // 2 + q] = 2.0
-                    buf2[cnt + pad // 2 + q] = 2.0
-                m0 = _median25(buf0)
-                m1 = _median25(buf1)
-                m2 = _median25(buf2)
-            else:
-                k = (cnt - 1) // 2
-                m0 = _select(buf0, cnt, k)
-                m1 = _select(buf1, cnt, k)
-                m2 = _select(buf2, cnt, k)
-            s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-            if s < 1e-6:
-                out[r, c, 0] = np.nan
-                out[r, c, 1] = np.nan
-                out[r, c, 2] = np.nan
-            else:
-                out[r, c, 0] = m0 / s
-                out[r, c, 1] = m1 / s
-                out[r, c, 2] = m2 / s
+            _median_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
+
+
+@njit(cache=True, nogil=True)
+def _median_gather(nrm, half, pix, out):
+    """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
+    `_median_filter` followed by `_gather`, without filtering pixels no kept point uses."""
+    C = nrm.shape[1]
+    w = 2 * half + 1
+    buf0 = np.empty(w * w)
+    buf1 = np.empty(w * w)
+    buf2 = np.empty(w * w)
+    for i in range(pix.shape[0]):
+        p = pix[i]
+        if p < 0:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+        else:
+            r = p // C
+            _median_one(nrm, r, p - r * C, half, buf0, buf1, buf2, out, i)
 
 
 @njit(cache=True, nogil=True)
@@ -448,7 +477,7 @@ def _gather(img, pix, out):
 
 
 def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_valid=None,
-                     include_empty=False, return_info=False):
+                     include_empty=False, return_info=False, select=None):
     """Ring FALS unit normals of the points of one scan, in the LiDAR frame, facing the sensor.
 
     points: (N, 3) LiDAR-frame points (non-finite rows allowed: NaN normal).
@@ -458,6 +487,8 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     min_valid: valid pixels needed in the window (default ceil(W^2 / 2), 5 for W = 3).
     include_empty: reproduce the reference's approximate M (empty neighbours add their mean bearing).
     return_info: also return a dict with counts (bad_points, no_normal_pixels, pixels).
+    select: indices of the points whose normals are wanted (all points take part in the image);
+    the median filter then runs only at their pixels, and the result has len(select) rows.
 
     Returns (N, 3) float64; rows are NaN where no normal could be estimated.
     """
@@ -487,12 +518,13 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     n_bad = _build_image(pts, rg, n_rings, n_cols, rng, vec, pix)
     nrm = np.empty((n_rings, n_cols, 3))
     n_fail = _fals_normals(rng, vec, window // 2, min_valid, bool(include_empty), nrm)
+    if select is not None:
+        pix = np.ascontiguousarray(pix[np.asarray(select, dtype=np.int64)])
+    out = np.empty((pix.shape[0], 3))
     if median > 1:
-        filt = np.empty_like(nrm)
-        _median_filter(nrm, median // 2, filt)
-        nrm = filt
-    out = np.empty((pts.shape[0], 3))
-    _gather(nrm, pix, out)
+        _median_gather(nrm, median // 2, pix, out)
+    else:
+        _gather(nrm, pix, out)
     if return_info:
         info = {"bad_points": int(n_bad), "no_normal_pixels": int(n_fail),
                 "pixels": int(np.count_nonzero(rng))}
