@@ -20,6 +20,7 @@ import numpy as np
 from loglio2_ros.core import so3
 from loglio2_ros.core.config import Config
 from loglio2_ros.core.measurements import ImuSamples, Scan
+from loglio2_ros.core.uncertainty import residual_variance
 
 log = logging.getLogger("loglio2_ros.odometry")
 
@@ -358,10 +359,8 @@ class Pipeline:
             normals_full[idx] = n_l
             self._assoc_normals = normals_full
             cov_l = self._lidar_covariance(pts_l[idx], normals_l[idx], n_l)
-            point_var = np.einsum("ni,nij,nj->n", n_l, cov_l, n_l)  # n^T R_wl Sigma_L R_wl^T n
-            J = np.concatenate([p_w[idx] - a.center[idx], -n_w], axis=1)  # d r / d[n; q]
-            plane_var = np.einsum("ni,nij,nj->n", J, a.plane_cov[idx], J)
-            sigma2 = np.maximum(point_var + plane_var, 1e-12)
+            sigma2 = residual_variance(p_w[idx], n_w, a.center[idx], a.plane_cov[idx], cov_l, R_wl)  # eq. (23)
+            sigma2 = np.maximum(sigma2, 1e-12)
             H = self._ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
             return H, -a.residual[idx], 1.0 / sigma2
 

@@ -267,3 +267,40 @@ def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=
                          f(P_rot, (3, 3)), f(P_pos, (3, 3)),
                          z if P_rot_LI is None else f(P_rot_LI, (3, 3)),
                          z if P_pos_LI is None else f(P_pos_LI, (3, 3)), bool(reference_world_point_bug))
+
+
+@njit(cache=True, nogil=True)
+def residual_variance(points_w, normals_w, centers, plane_covs, covs_l, R_wl):
+    """Variance of each point-to-plane residual r = n^T (p_w - q), the weight of eq. (23).
+
+    sigma^2 = J Sigma_nq J^T + n^T R_wl Sigma_L R_wl^T n,  J = [(p_w - q)^T, -n^T] over [normal; center]
+    (anchors §2.1): the plane's normal/centre uncertainty plus the LiDAR-frame point covariance rotated to
+    the world. Pose uncertainty is the filter's state, so it is not included. All inputs (N, ...) rows.
+    """
+    n = points_w.shape[0]
+    out = np.empty(n)
+    J = np.empty(6)
+    nl = np.empty(3)
+    for i in range(n):
+        for a in range(3):
+            J[a] = points_w[i, a] - centers[i, a]
+            J[3 + a] = -normals_w[i, a]
+            acc = 0.0
+            for b in range(3):  # R_wl^T n: the normal in the LiDAR frame
+                acc += R_wl[b, a] * normals_w[i, b]
+            nl[a] = acc
+        v = 0.0
+        C = plane_covs[i]
+        for a in range(6):
+            t = 0.0
+            for b in range(6):
+                t += C[a, b] * J[b]
+            v += J[a] * t
+        S = covs_l[i]
+        for a in range(3):
+            t = 0.0
+            for b in range(3):
+                t += S[a, b] * nl[b]
+            v += nl[a] * t
+        out[i] = v
+    return out
