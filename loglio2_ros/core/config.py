@@ -164,6 +164,9 @@ class Odometry:
                                                              _range(5, 100000)))
     max_gyro: float = field(default=10.0, metadata=_meta("IMU samples with |omega_axis| above this (rad/s) are dropped",
                                                          _positive))
+    max_acc: float = field(default=100.0, metadata=_meta(
+        "IMU samples with |acc_axis| above this (m/s^2, after the unit scale found at initialisation) are dropped",
+        _positive))
     imu_max_gap: float = field(default=0.05, metadata=_meta("an IMU gap longer than this (s) is logged and inflates P",
                                                             _positive))
     imu_wait: float = field(default=0.5, metadata=_meta(

@@ -96,7 +96,7 @@ class Pipeline:
         self._t_last = None  # time of the current state (last scan end)
         self._last_sample = None  # last IMU sample used (carried into the next propagation)
         self._acc_scale = 1.0
-        self._map_ready = False
+        self._scans_since_init = 0
 
     def reset(self, reason: str) -> None:
         """Clear filter, map and buffers (e.g. the bag looped); counted and logged once per event."""
@@ -125,10 +125,13 @@ class Pipeline:
                 self._warn_once("imu_order", "duplicate or out-of-order IMU stamp dropped "
                                              "(counted in imu_dropped_out_of_order)")
                 return
-        if np.max(np.abs(gyro)) > self.cfg.odometry.max_gyro:
+        acc_scale = self._acc_scale if self.state is not None else 1.0  # g-unit IMUs read ~1 before init
+        if (np.max(np.abs(gyro)) > self.cfg.odometry.max_gyro
+                or np.max(np.abs(acc)) * acc_scale > self.cfg.odometry.max_acc):
             self.counters["imu_dropped_saturated"] += 1
-            self._warn_once("imu_sat", "IMU sample with |omega| > odometry.max_gyro = %.1f rad/s dropped",
-                            self.cfg.odometry.max_gyro)
+            self._warn_once("imu_sat", "saturated IMU sample dropped (|omega| > odometry.max_gyro = %.1f rad/s or "
+                                       "|acc| > odometry.max_acc = %.1f m/s^2; counted in imu_dropped_saturated)",
+                            self.cfg.odometry.max_gyro, self.cfg.odometry.max_acc)
             return
         self._imu_t.append(t)
         self._imu_g.append(gyro)
@@ -148,8 +151,10 @@ class Pipeline:
             return []
         if stamp < self._last_scan_stamp - 1e-3:
             self.reset(f"LiDAR stamp jumped backwards by {self._last_scan_stamp - stamp:.3f} s (looped bag?)")
-        if np.isfinite(self._last_imu_t) and stamp > self._last_imu_t + 1.0 + self.cfg.odometry.imu_wait:
-            # far ahead of the IMU stream: a glitched stamp; waiting would stall every later scan
+        horizon = self.cfg.odometry.imu_wait + 2.0 / self.cfg.preprocess.scan_rate
+        if np.isfinite(self._last_imu_t) and stamp > self._last_imu_t + horizon:
+            # ahead of the live IMU clock by more than the wait: a glitched stamp. Queuing it would push the scans
+            # before it out without IMU and make the next good scan look like a loop (a reset).
             self.counters["scans_skipped_future_stamp"] += 1
             self._warn_once("future", "scan stamped %.3f s ahead of the newest IMU sample dropped "
                                       "(counted in scans_skipped_future_stamp)", stamp - self._last_imu_t)
@@ -304,6 +309,11 @@ class Pipeline:
             self.reset("state diverged (velocity or bias beyond physical bounds)")
             return None
         self.state, self.P, self._t_last = state, P, scan_end
+        self._scans_since_init += 1
+        if self._scans_since_init <= 5 and np.linalg.norm(state.v) > 0.5:
+            self._warn_once("moving_start", "the sensor was moving at initialisation (|v| = %.2f m/s after %d scans): "
+                                            "initialised anyway; the first map is not motion compensated",
+                            np.linalg.norm(state.v), self._scans_since_init)
 
         # --- map update with the updated state (§VI-C)
         t4 = time.perf_counter()
