@@ -117,3 +117,167 @@ def test_same_input_twice_is_bit_identical(rec, events, baseline):
     for a, b in zip(baseline[1], again):
         np.testing.assert_array_equal(a.cov6, b.cov6)
         np.testing.assert_array_equal(a.points_world, b.points_world)
+
+
+# ------------------------------------------------------------------------------------------------ IMU faults
+def _insert_after(events, pred_idx, items):
+    """events with items[k] inserted right after the event at index pred_idx[k]."""
+    out, extra = [], {}
+    for i, it in zip(pred_idx, items):
+        extra.setdefault(i, []).append(it)
+    for i, e in enumerate(events):
+        out.append(e)
+        out += extra.get(i, [])
+    return out
+
+
+def test_imu_duplicates_out_of_order_nan_and_gyro_spikes_dropped_without_trace(rec, events, baseline):
+    """Bad samples interleaved with the good stream are dropped and counted; what remains is exactly the clean
+    stream, so the trajectory is bit-identical to the clean run."""
+    imu_idx = [i for i, e in enumerate(events) if e[0] == "imu"]
+    rng = np.random.default_rng(0)
+    where = sorted(rng.choice(imu_idx[30:-30], size=40, replace=False))
+    items, n = [], {"dup": 0, "ooo": 0, "nan": 0, "sat": 0}
+    for k, i in enumerate(where):
+        _, t, g, a = events[i]
+        kind = ("dup", "ooo", "nan", "sat")[k % 4]
+        n[kind] += 1
+        if kind == "dup":
+            items.append(("imu", t, g, a))  # the same sample again
+        elif kind == "ooo":
+            items.append(("imu", t - 0.02, g + 0.1, a + 1.0))  # an older sample arriving late
+        elif kind == "nan":
+            bad_g, bad_a = g.copy(), a.copy()
+            (bad_g if k % 8 < 4 else bad_a)[k % 3] = np.nan if k % 3 else np.inf
+            items.append(("imu", t + 0.001, bad_g, bad_a))
+        else:
+            items.append(("imu", t + 0.001, np.array([0.0, 0.0, 35.0]) * (1 if k % 2 else -1), a))  # gyro rail
+    items.append(("imu", float("nan"), events[where[0]][2], events[where[0]][3]))  # NaN stamp
+    n["nan"] += 1
+    pipe, results = run_events(rec, _insert_after(events, where + [where[0]], items))
+    assert pipe.counters["imu_dropped_nan"] == n["nan"]
+    assert pipe.counters["imu_dropped_out_of_order"] == n["dup"] + n["ooo"]
+    assert pipe.counters["imu_dropped_saturated"] == n["sat"]
+    assert pipe.counters["resets"] == 0
+    assert_same_trajectory(baseline[1], results)
+    summary = pipe.summary()["counters"]
+    assert summary["imu_dropped_nan"] == n["nan"] and summary["imu_dropped_saturated"] == n["sat"]
+
+
+@pytest.mark.xfail(strict=True, reason="F1 in /tmp/robustness_findings.md: only the gyro is checked for saturation")
+def test_accelerometer_saturation_spike_dropped(rec, events, baseline):
+    """A spike at the rail of a +-16 g accelerometer (one sample between two good ones) must not reach the
+    filter: dropped and counted, trajectory unchanged."""
+    imu_idx = [i for i, e in enumerate(events) if e[0] == "imu"]
+    where = imu_idx[400:700:60]
+    items = [("imu", events[i][1] + 0.001, events[i][2], np.array([16 * 9.81, -16 * 9.81, 16 * 9.81]))
+             for i in where]
+    pipe, results = run_events(rec, _insert_after(events, where, items))
+    assert pipe.counters["imu_dropped_saturated"] == len(where)
+    assert_same_trajectory(baseline[1], results)
+
+
+def test_imu_gap_propagates_logs_and_inflates_covariance(rec, events, baseline, caplog):
+    """0.5 s without IMU while driving: the scans in the gap are still processed (propagated with the last
+    sample), a log line says so, and the covariance after the gap is larger than in the clean run."""
+    t0, t1 = 2.5, 3.0
+    gap_events = [e for e in events if not (e[0] == "imu" and t0 < e[1] < t1)]
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, gap_events)
+    assert_finite(results)
+    assert pipe.counters["imu_gaps"] >= 1
+    assert warnings_matching(caplog, "IMU gap")
+    assert len(results) >= len(baseline[1]) - 1
+    assert pipe.counters["resets"] == 0
+    base = {round(r.stamp, 6): r for r in baseline[1]}
+    after = [r for r in results if t0 < r.stamp <= t1 + 0.1 and round(r.stamp, 6) in base]
+    assert after, "no scan inside the gap was processed"
+    ratios = [np.trace(r.cov6[:3, :3]) / np.trace(base[round(r.stamp, 6)].cov6[:3, :3]) for r in after]
+    print("position covariance trace ratio gap / clean:", np.round(ratios, 2))
+    assert max(ratios) > 1.5
+    # it recovers: ATE over the whole run stays small
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.15
+
+
+def test_scan_newer_than_newest_imu_waits_bounded(rec, events):
+    """IMU stops at 3.0 s while scans keep coming: every scan waits at most `odometry.imu_wait` of sensor
+    time, is then processed with the IMU that exists (counted), and the output lags boundedly."""
+    cfg = _cfg(rec)
+    pipe = Pipeline(cfg)
+    lags, out = [], []
+    for e in events:
+        if e[0] == "imu":
+            if e[1] < 3.0:
+                pipe.add_imu(e[1], e[2], e[3])
+            continue
+        out += pipe.add_scan(e[1])
+        if e[1].stamp > 3.0 and out:
+            lags.append(e[1].stamp - out[-1].stamp)
+    assert_finite(out)
+    assert pipe.counters["scans_imu_late"] >= 5
+    assert lags and max(lags) <= cfg.odometry.imu_wait + 2 * PERIOD + 1e-6
+    n_before_flush = len(out)
+    out += pipe.flush()
+    assert len(out) - n_before_flush <= math.ceil(cfg.odometry.imu_wait / PERIOD) + 1
+    assert len(out) >= len(rec.scans) - 1
+
+
+@pytest.mark.parametrize("ahead", [100.0, pytest.param(1.2, marks=pytest.mark.xfail(
+    strict=True, reason="F2 in /tmp/robustness_findings.md: a scan 1.2 s ahead resets filter and map"))])
+def test_scan_stamped_in_the_future_dropped_without_reset(rec, events, baseline, ahead):
+    """A glitched scan stamped `ahead` s in the future is dropped and counted; it neither stalls nor resets the
+    filter, and the rest of the run is bit-identical to the clean run."""
+    scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
+    i = scan_idx[25]
+    s = events[i][1]
+    bad = ("scan", _copy_scan(s, stamp=s.stamp + ahead))
+    pipe, results = run_events(rec, _insert_after(events, [i], [bad]))
+    assert pipe.counters["resets"] == 0
+    assert sum(v for k, v in pipe.counters.items() if k.startswith("scans_skipped")) == 1
+    assert_same_trajectory(baseline[1], results)
+
+
+def _from(events, t0):
+    """The events from sensor time t0 on (the node started while the recording plays)."""
+    return [e for e in events if (e[1] if e[0] == "imu" else e[1].stamp) >= t0]
+
+
+@pytest.fixture(scope="module")
+def moving_start(rec, events):
+    """The street run started at 2.5 s, driving at 2.6 m/s and accelerating (smoothly: the IMU looks static)."""
+    return run_events(rec, _from(events, 2.5))
+
+
+@pytest.mark.xfail(strict=True, reason="F3 in /tmp/robustness_findings.md: static-looking init gives v a 1 cm/s "
+                                       "prior, no warning, filter stands still")
+def test_start_while_moving_initialises_with_warning(rec, events, caplog):
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, _from(events, 2.5))
+    assert_finite(results)
+    assert len(results) >= 18
+    m = ate_of(results, rec.gt)
+    print("start while moving: ATE", m["ate_rmse_m"], "path", m.get("path_length_m"))
+    assert warnings_matching(caplog, "moving")
+    assert m["ate_rmse_m"] < 1.0  # tracks (10 % of the 11 m path), instead of registering in place
+
+
+def test_start_while_moving_no_nan(moving_start):
+    pipe, results = moving_start
+    assert_finite(results)
+    assert len(results) >= 18 and pipe.counters["resets"] == 0
+
+
+def test_two_pipelines_in_one_process_share_nothing(rec, events, baseline, moving_start):
+    """Two pipelines fed alternately (different inputs) give exactly their solo trajectories."""
+    ev_b = _from(events, 2.5)
+    pa, pb = Pipeline(_cfg(rec)), Pipeline(_cfg(rec))
+    out_a, out_b = [], []
+    ia = ib = 0
+    while ia < len(events) or ib < len(ev_b):  # interleave, a few events of each in turn
+        out_a += feed(pa, events[ia:ia + 7], flush=False)
+        out_b += feed(pb, ev_b[ib:ib + 5], flush=False)
+        ia, ib = ia + 7, ib + 5
+    out_a += pa.flush()
+    out_b += pb.flush()
+    assert_same_trajectory(baseline[1], out_a)
+    assert_same_trajectory(moving_start[1], out_b)
