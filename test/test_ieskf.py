@@ -111,6 +111,7 @@ def test_update_equals_dense_kalman_map_step():
     fn = _measure(pb, nn, qq)
     # one iteration from the prior
     x1, P1, info = ieskf.iterated_update(prior, P, fn, max_iter=1)
+    assert info["n_suppressed"] == 0  # well-conditioned: the default degeneracy handling is inactive
     xd, Pd = _dense_step(prior, prior, P, *fn(prior))
     assert np.abs(x1.boxminus(xd)).max() < 1e-8
     assert np.abs(P1 - Pd).max() < 1e-8 * np.abs(Pd).max()
@@ -127,7 +128,7 @@ def test_converged_update_is_the_map_of_eq_23():
     true, prior, P, pb, nn, qq = _scene(rng, n_per=30)
     sigma = 0.5  # weak measurements so that the prior matters
     fn = _measure(pb, nn, qq, sigma=sigma)
-    x, P_post, info = ieskf.iterated_update(prior, P, fn, max_iter=60, eps=1e-13)
+    x, P_post, info = ieskf.iterated_update(prior, P, fn, max_iter=60, eps=1e-13, suppress_ratio=0.0)
     assert info["converged"]
     L_inv = np.linalg.inv(np.linalg.cholesky(P))
 
@@ -247,3 +248,28 @@ def test_state_plausibility_guard():
         assert isinstance(ieskf.implausibility(s), str)
     assert ieskf.state_is_plausible(State(v=[60.0, 0, 0]), max_velocity=100.0)
     assert not ieskf.state_is_plausible(ok, P=np.full((18, 18), np.nan))
+
+
+def test_weak_biased_direction_is_suppressed():
+    """A corridor (walls, floor, ceiling) with a few points on a wrongly mapped end wall: the axis is weak and
+    biased. The default update leaves the axis to the prior (and its variance); suppress_ratio=0 is pulled."""
+    rng = np.random.default_rng(10)
+    true, prior, _, _, _, _ = _scene(rng)
+    P = np.diag(np.r_[np.full(3, 0.04), np.full(3, 0.01), np.full(12, 0.01)])
+    walls = [(np.array([0, 1.0, 0]), np.array([0, 5.0, 0])), (np.array([0, -1.0, 0]), np.array([0, -5.0, 0])),
+             (np.array([0, 0, 1.0]), np.array([0, 0, -1.5])), (np.array([0, 0, -1.0]), np.array([0, 0, 3.0]))]
+    pw, nn, qq = _planes_scene(rng, n_per=300, planes=walls)
+    end_w, end_n, end_q = _planes_scene(rng, n_per=3, planes=[(np.array([-1.0, 0, 0]), np.array([30.0, 0, 0]))])
+    end_w[:, 1:] = np.clip(end_w[:, 1:], -1, 1)
+    pb = np.vstack([(pw - true.p) @ true.R, (end_w - true.p) @ true.R])
+    nn = np.vstack([nn, end_n])
+    qq = np.vstack([qq, end_q + [0.5, 0, 0]])  # the end wall sits 0.5 m off in the map
+    fn = _measure(pb, nn, qq)
+    x_s, P_s, i_s = ieskf.iterated_update(prior, P, fn, max_iter=6)
+    x_k, P_k, i_k = ieskf.iterated_update(prior, P, fn, max_iter=6, suppress_ratio=0.0)
+    assert i_s["n_suppressed"] == 1 and i_k["n_suppressed"] == 0 and i_s["degenerate"] and i_k["degenerate"]
+    assert abs(x_s.p[0] - prior.p[0]) < 1e-3 and P_s[0, 0] > 0.99 * P[0, 0]
+    assert abs(x_k.p[0] - prior.p[0]) > 0.05 and P_k[0, 0] < 0.5 * P[0, 0]
+    for x in (x_s, x_k):  # the observed directions converge either way
+        assert np.abs(x.p[1:] - true.p[1:]).max() < 1e-3
+        assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 0.05
