@@ -300,13 +300,27 @@ class Config:
         return Config.from_flat(flat, source=str(path))
 
     def to_yaml(self, node_name: str = "/**") -> str:
-        import yaml
+        """A ROS 2 params file of this configuration (groups as blocks, lists inline, floats as floats)."""
+        import json
 
-        nested: Dict[str, Dict[str, Any]] = {}
+        def fmt(v):
+            if isinstance(v, bool):
+                return "true" if v else "false"
+            if isinstance(v, str):
+                return json.dumps(v) if (not v or v[0] in "*&!%@`{[" or ":" in v or v.strip() != v) else v
+            if isinstance(v, list):
+                return "[" + ", ".join(fmt(x) for x in v) + "]"
+            return repr(v)
+
+        lines = [f"{node_name}:", "  ros__parameters:"]
+        group = None
         for key, v in self.flat().items():
             g, n = key.split(".", 1)
-            nested.setdefault(g, {})[n] = v
-        return yaml.safe_dump({node_name: {"ros__parameters": nested}}, sort_keys=False, default_flow_style=None)
+            if g != group:
+                lines.append(f"    {g}:")
+                group = g
+            lines.append(f"      {n}: {fmt(v)}")
+        return "\n".join(lines) + "\n"
 
 
 def _coerce(spec: ParamSpec, raw: Any) -> Any:
