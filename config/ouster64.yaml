@@ -32,7 +32,7 @@
       acc_cov: 0.1
       gyr_cov: 0.1
       b_acc_cov: 0.000106
-      b_gyr_cov: 4e-06
+      b_gyr_cov: 4.0e-06
     cov_scale:
       roughness_cov_scale: 0.01
       incident_cov_scale: 0.8

@@ -93,7 +93,8 @@ def test_invalid_parameters_are_refused_with_the_key_named(key, value, fragment)
 
 
 def test_yaml_round_trip(tmp_path):
-    cfg = Config().replace(**{"mapping.voxel_size": 0.8, "odometry.mode": "pvlio"})
+    cfg = Config().replace(**{"mapping.voxel_size": 0.8, "odometry.mode": "pvlio", "noise_model.b_gyr_cov": 4e-6,
+                              "noise_model.acc_cov": 1e20, "common.lid_topic": "/a:b"})
     p = tmp_path / "out.yaml"
     p.write_text(cfg.to_yaml())
     assert Config.from_yaml(p).flat() == cfg.flat()
@@ -106,3 +107,11 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("a: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         Config.from_yaml(bad)
+
+
+@pytest.mark.parametrize("name", ["velodyne32.yaml", "vlp16.yaml", "ouster64.yaml"])
+def test_every_shipped_params_file_loads(name):
+    from pathlib import Path
+
+    cfg = Config.from_yaml(Path(__file__).parents[1] / "config" / name)
+    assert cfg.preprocess.scan_line in (16, 32, 64)

@@ -310,6 +310,12 @@ class Config:
                 return json.dumps(v) if (not v or v[0] in "*&!%@`{[" or ":" in v or v.strip() != v) else v
             if isinstance(v, list):
                 return "[" + ", ".join(fmt(x) for x in v) + "]"
+            if isinstance(v, float):  # YAML 1.1 (PyYAML) needs a '.' in the mantissa: 4e-06 -> 4.0e-06
+                r = repr(v)
+                m, e = (r.split("e") + [""])[:2] if "e" in r else (r, None)
+                if e is not None and "." not in m:
+                    r = f"{m}.0e{e}"
+                return r
             return repr(v)
 
         lines = [f"{node_name}:", "  ros__parameters:"]
