@@ -281,3 +281,139 @@ def test_two_pipelines_in_one_process_share_nothing(rec, events, baseline, movin
     out_b += pb.flush()
     assert_same_trajectory(baseline[1], out_a)
     assert_same_trajectory(moving_start[1], out_b)
+
+
+# ------------------------------------------------------------------------------------------------ cloud faults
+@pytest.mark.xfail(strict=True, reason="F4 in /tmp/robustness_findings.md: a skipped scan consumes the next scan's IMU")
+def test_empty_and_all_nan_scans_skipped_without_trace(rec, events, baseline):
+    """An empty cloud and an all-NaN cloud arriving between two good scans are skipped and counted, and leave
+    no trace: they must not eat the IMU samples of the next scan (trajectory bit-identical to the clean run)."""
+    scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
+    bad, where = [], []
+    for k, i in enumerate(scan_idx[15:35:4]):
+        s = events[i][1]
+        n = len(s.points) if k % 2 else 0
+        pts = np.full((n, 3), np.nan)
+        bad.append(("scan", Scan(s.stamp + 0.05, pts, None, None, np.linspace(0, 0.1, n) if n else None, "s")))
+        where.append(i)
+    for i in scan_idx[17:35:4]:  # too few points (4 valid ones, late in the sweep): skipped as well
+        s = events[i][1]
+        pts = np.full((200, 3), np.nan)
+        pts[-4:] = s.points[-4:]
+        bad.append(("scan", Scan(s.stamp + 0.05, pts, None, None, np.full(200, 0.09), "s")))
+        where.append(i)
+    pipe, results = run_events(rec, _insert_after(events, where, bad))
+    n_nan = sum(int(np.isnan(b[1].points[:, 0]).sum()) for b in bad)
+    assert pipe.counters["scans_skipped_empty"] == len(bad)
+    assert pipe.counters["nan_points"] == n_nan
+    assert pipe.counters["imu_gaps"] == 0 and pipe.counters["resets"] == 0
+    assert_same_trajectory(baseline[1], results)
+
+
+def bag_items(rec, layout="velodyne"):
+    """[(t_ns, topic, msg)] in arrival order, as `sim.write_recording` writes them (scan at stamp + period)."""
+    from loglio2_ros.io.bags import imu_message, pointcloud_message
+    from loglio2_ros.io.pointcloud import cloud_array
+
+    lid, imu = rec.params["common.lid_topic"], rec.params["common.imu_topic"]
+    items = [(int(round(t * 1e9)), 1, imu, imu_message(t, rec.imu.gyro[j], rec.imu.acc[j]))
+             for j, t in enumerate(rec.imu.t)]
+    for s in rec.scans:
+        arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=layout)
+        items.append((int(round((s.stamp + PERIOD) * 1e9)), 0, lid, pointcloud_message(arr, s.stamp, "lidar")))
+    items.sort(key=lambda x: (x[0], x[1]))
+    return [(t, topic, msg) for t, _, topic, msg in items]
+
+
+def write_bag(path, items):
+    from loglio2_ros.io.bags import BagWriter
+
+    with BagWriter(path, storage="mcap") as w:
+        for t_ns, topic, msg in items:
+            if isinstance(msg, (bytes, bytearray)):
+                w.write_raw(topic, t_ns, msg)
+            else:
+                w.write(topic, t_ns, msg)
+    return str(path)
+
+
+def _scan_items(items, topic):
+    return [i for i, it in enumerate(items) if it[1] == topic]
+
+
+def _cloud(points, stamp, dtype=None, is_dense=False, **cols):
+    from loglio2_ros.io.bags import pointcloud_message
+
+    if dtype is None:
+        from loglio2_ros.io.pointcloud import cloud_array
+
+        arr = cloud_array(points, layout="velodyne", **cols)
+    else:
+        arr = np.zeros(len(points), dtype=dtype)
+        for c, k in zip("xyz", range(3)):
+            arr[c] = points[:, k]
+        for name, v in cols.items():
+            arr[name] = v
+    msg = pointcloud_message(arr, stamp, "lidar")
+    return dataclasses.replace(msg, is_dense=is_dense)
+
+
+def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, caplog):
+    """Through the offline runner: clouds that cannot be read safely are rejected with a clear message and
+    counted (the run continues); clouds that can be read are cleaned, and what was dropped is counted."""
+    items = bag_items(rec)
+    lid = rec.params["common.lid_topic"]
+    idx = _scan_items(items, lid)
+    scans = rec.scans
+    rng = np.random.default_rng(1)
+    expect_nan = 0
+    rejected = {}
+
+    def put(k, msg):
+        items[idx[k]] = (items[idx[k]][0], lid, msg)
+
+    s = scans[14]
+    put(14, _cloud(np.empty((0, 3)), s.stamp))  # empty
+    s = scans[17]
+    put(17, _cloud(np.full((len(s.points), 3), np.nan), s.stamp, time=s.time, ring=s.ring))  # all NaN
+    expect_nan += len(s.points)
+    s = scans[20]
+    pts = s.points.copy()
+    hit = rng.random(len(pts)) < 0.3
+    pts[hit] = [np.nan, np.inf, -np.inf]  # partly NaN/inf, and is_dense claims there are none
+    expect_nan += int(hit.sum())
+    put(20, _cloud(pts, s.stamp, is_dense=True, time=s.time, ring=s.ring, intensity=s.intensity))
+    s = scans[23]
+    m = _cloud(s.points, s.stamp, time=s.time, ring=s.ring)
+    put(23, dataclasses.replace(m, point_step=16, row_step=16 * m.width))  # fields past point_step
+    rejected[23] = "point_step"
+    s = scans[26]
+    put(26, _cloud(np.round(s.points), s.stamp, dtype=np.dtype([("x", "<i2"), ("y", "<i2"), ("z", "<i2")])))
+    rejected[26] = "x/y/z must be float"
+    s = scans[29]
+    m = _cloud(s.points, s.stamp, time=s.time, ring=s.ring)
+    put(29, dataclasses.replace(m, data=m.data[: len(m.data) // 2]))  # data shorter than the header claims
+    rejected[29] = "truncated"
+    s = scans[32]
+    m = _cloud(s.points, s.stamp, time=s.time, ring=s.ring)
+    put(32, dataclasses.replace(m, fields=[dataclasses.replace(m.fields[0], datatype=11)] + list(m.fields[1:])))
+    rejected[32] = "datatype"
+    s = scans[35]  # unusual but valid types: float64 xyz, float32 ring, float64 time
+    odd = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("ring", "<f4"), ("time", "<f8")])
+    put(35, _cloud(s.points, s.stamp, dtype=odd, ring=s.ring.astype(np.float32), time=s.time))
+    bag = write_bag(tmp_path / "bad_clouds", items)
+
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
+    assert_finite(results)
+    assert pipe.counters["bag_messages_skipped"] == len(rejected)
+    assert pipe.counters["scans_skipped_empty"] == 2
+    assert pipe.counters["nan_points"] == expect_nan
+    assert len(results) == len(scans) - 2 - len(rejected)
+    stamps = np.array([r.stamp for r in results])
+    assert np.any(np.abs(stamps - (scans[35].stamp + scans[35].time.max())) < 1e-3)  # the odd-typed cloud
+    assert np.any(np.abs(stamps - (scans[20].stamp + scans[20].time[~hit].max())) < 1e-3)  # the cleaned one
+    msgs = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    for k, text in rejected.items():
+        assert any(text in m for m in msgs), f"no clear message for the cloud with a bad {text}: {msgs}"
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.08
