@@ -25,6 +25,10 @@ coordinates p_b, world point p_w = R p_b + p, and a plane (unit normal n, point 
     r_inv_j = 1 / sigma_j^2                        inverse variance of h_j, eq. (23)
 
 so that h_j(x [+] delta) ~= -z_j + H_j delta and the update solves H delta ~= z.
+
+Degeneracy: `iterated_update` reports the eigenvalues of the 6x6 information H^T R^-1 H and flags a weak
+position block; by default it also leaves directions with almost no information to the prior
+(`suppress_ratio`), so P keeps a large variance there instead of trusting a weak, biased constraint.
 """
 import logging
 from dataclasses import dataclass, field
@@ -284,7 +288,7 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
         WA = np.linalg.solve(S, A)  # (I + A P11)^-1 A  (symmetric)
         Wb = np.linalg.solve(S, b)
         KH6 = Pc @ WA  # K H = [KH6, 0]
-        delta = Pc @ Wb + KH6 @ mu[:6] - mu
+        delta = Pc @ Wb + KH6 @ mu[:6] - mu  # eq. (23): the Gauss-Newton step of the MAP, in Kalman form
         if not np.isfinite(delta).all():
             log.warning("iEKF update produced a non-finite increment: update skipped, state kept")
             info.update(skipped=True, effective=m)
