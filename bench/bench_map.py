@@ -8,7 +8,8 @@ LUFA map and a rigorous map, so the two update costs are compared on identical i
     python bench/bench_map.py [--scans 100] [--leaf 0.4] [--assoc-calls 4] [--json FILE]
 
 Numba warm-up (first update/associate of a fresh map, including cache load/compile) is reported
-separately and excluded from the per-scan figures.
+separately and excluded from the per-scan figures. Wall time and thread CPU time are both given
+(the CPU time is less sensitive to other processes on a shared machine).
 """
 import argparse
 import json
@@ -106,18 +107,20 @@ def run_map(mode, scans, assoc_calls, leaf):
     t0 = time.perf_counter()
     vm.associate(scans[1][0], scans[1][1], sensor_pos=scans[1][2])
     warm_assoc = time.perf_counter() - t0
-    upd, asc, npts, valid = [], [], [], []
+    upd, asc, npts, valid, upd_cpu, asc_cpu = [], [], [], [], [], []
     counts = {"rigorous": 0, "lufa": 0}
     for pts, cov, origin in scans[1:]:
         a = None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for _ in range(assoc_calls):
             a = vm.associate(pts, cov, sensor_pos=origin)
         asc.append((time.perf_counter() - t0) / assoc_calls * 1e3)
+        asc_cpu.append((time.thread_time() - c0) / assoc_calls * 1e3)
         valid.append(float(a.valid.mean()))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         info = vm.update(pts, cov, sensor_pos=origin)
         upd.append((time.perf_counter() - t0) * 1e3)
+        upd_cpu.append((time.thread_time() - c0) * 1e3)
         vm.prune(origin)
         npts.append(pts.shape[0])
         counts["rigorous"] += info["rigorous"]
@@ -130,6 +133,8 @@ def run_map(mode, scans, assoc_calls, leaf):
         "warmup_associate_s": warm_assoc,
         "update_ms_mean": float(upd.mean()), "update_ms_p95": float(np.percentile(upd, 95)),
         "update_ms_median": float(np.median(upd)),
+        "update_cpu_ms_mean": float(np.mean(upd_cpu)),
+        "associate_cpu_ms_mean": float(np.mean(asc_cpu)),
         "associate_ms_mean": float(asc.mean()), "associate_ms_p95": float(np.percentile(asc, 95)),
         "points_per_scan_mean": float(np.mean(npts)),
         "valid_fraction_mean": float(np.mean(valid)),
@@ -147,21 +152,23 @@ def main(argv=None):
     ap.add_argument("--leaf", type=float, default=0.4, help="downsampling leaf (m)")
     ap.add_argument("--assoc-calls", type=int, default=4, help="associations per scan (iEKF iterations)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed", type=float, default=10.0, help="vehicle speed (m/s); slower = fuller voxels")
     ap.add_argument("--json", help="write results as JSON to this file")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    scans = make_scans(args.scans + 1, args.leaf, seed=args.seed)
+    scans = make_scans(args.scans + 1, args.leaf, seed=args.seed, speed=args.speed)
     gen_s = time.perf_counter() - t0
-    res = {"scans": args.scans, "leaf": args.leaf, "scan_generation_s": gen_s}
+    res = {"scans": args.scans, "leaf": args.leaf, "speed": args.speed, "scan_generation_s": gen_s}
     for mode in ("lufa", "rigorous"):
         res[mode] = run_map(mode, scans, args.assoc_calls, args.leaf)
     res["update_ratio_lufa_over_rigorous"] = res["lufa"]["update_ms_mean"] / res["rigorous"]["update_ms_mean"]
-    print(f"scans {args.scans}, {res['lufa']['points_per_scan_mean']:.0f} points/scan after {args.leaf} m "
+    print(f"scans {args.scans} at {args.speed} m/s, {res['lufa']['points_per_scan_mean']:.0f} points/scan after {args.leaf} m "
           f"downsampling (generated in {gen_s:.1f} s)")
     for mode in ("lufa", "rigorous"):
         r = res[mode]
-        print(f"{mode:9s} update mean {r['update_ms_mean']:6.2f} ms  p95 {r['update_ms_p95']:6.2f} ms | "
-              f"associate mean {r['associate_ms_mean']:5.2f} ms  p95 {r['associate_ms_p95']:5.2f} ms | "
+        print(f"{mode:9s} update mean {r['update_ms_mean']:6.2f} ms (cpu {r['update_cpu_ms_mean']:6.2f}) "
+              f"p95 {r['update_ms_p95']:6.2f} ms | associate mean {r['associate_ms_mean']:5.2f} ms "
+              f"(cpu {r['associate_cpu_ms_mean']:5.2f}) p95 {r['associate_ms_p95']:5.2f} ms | "
               f"valid {r['valid_fraction_mean']:.2f} | rigorous/scan {r['rigorous_per_scan']:.0f} "
               f"lufa/scan {r['lufa_per_scan']:.0f} | warm-up update {r['warmup_update_s']:.2f} s "
               f"associate {r['warmup_associate_s']:.2f} s")

@@ -210,15 +210,17 @@ def _release_points(S, C, meta, free_chunks, node):
 
 
 @njit(cache=True, nogil=True)
-def _append_point(S, C, meta, free_chunks, node, p, cov, v):
+def _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks, node, p, cov, v):
     """Store one point (with covariance and view vector) at the end of a node's chunk list."""
-    n_stored = S[5]
-    n_head = S[6]
-    n_tail = S[7]
-    c_next, c_pts, c_cov, c_view = C
     s = n_stored[node]
     if n_tail[node] < 0 or s % CHUNK == 0:
-        c = _alloc_chunk(C, meta, free_chunks)
+        if meta[M_CHUNK_FREE] > 0:
+            meta[M_CHUNK_FREE] -= 1
+            c = free_chunks[meta[M_CHUNK_FREE]]
+        else:
+            c = meta[M_CHUNK_HWM]
+            meta[M_CHUNK_HWM] += 1
+        c_next[c] = -1
         if n_tail[node] < 0:
             n_head[node] = c
         else:
@@ -234,8 +236,7 @@ def _append_point(S, C, meta, free_chunks, node, p, cov, v):
 
 
 @njit(cache=True, nogil=True)
-def _mark_dirty(S, meta, dirty, node):
-    n_flags = S[18]
+def _mark_dirty(n_flags, meta, dirty, node):
     if n_flags[node, F_DIRTY] == 0:
         n_flags[node, F_DIRTY] = 1
         dirty[meta[M_DIRTY_N]] = node
@@ -253,12 +254,9 @@ def _remove_plane_event(S, meta, removed, node):
 
 
 @njit(cache=True, nogil=True)
-def _orient_plane(S, node):
+def _orient_plane(n_view, p_evecs, p_cov, node):
     """Orient the normal towards the mean view vector (Ring-FALS normals or rays to the sensor);
     the flip negates the n-q blocks of the 6x6 covariance with it (anchors §2.2, §7.2)."""
-    n_view = S[11]
-    p_evecs = S[15]
-    p_cov = S[16]
     d = (p_evecs[node, 0, 0] * n_view[node, 0] + p_evecs[node, 1, 0] * n_view[node, 1]
          + p_evecs[node, 2, 0] * n_view[node, 2])
     if d < 0.0:
@@ -350,8 +348,9 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
      n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
+    c_next, c_pts, c_cov, c_view = C
     NC = n_layer.shape[0]
-    CC = C[0].shape[0]
+    CC = c_next.shape[0]
     vs = fp[P_VOXEL]
     max_layer = ip[I_MAX_LAYER]
     n_max = ip[I_N_MAX]
@@ -361,6 +360,8 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
     refit = ip[I_REFIT]
     planar_thr = fp[P_PLANAR]
     N = order.shape[0]
+    last_key = np.int64(-1)
+    last_root = np.int64(-1)
     for t in range(start, N):
         free_n = meta[M_NODE_FREE] + NC - meta[M_NODE_HWM]
         free_c = meta[M_CHUNK_FREE] + CC - meta[M_CHUNK_HWM]
@@ -375,13 +376,17 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         if key < 0:
             meta[M_RANGE_DROP] += 1
             continue
-        if key in D:
+        if key == last_key:
+            node = last_root             # points arrive grouped by root voxel (prepare_batch)
+        elif key in D:
             node = D[key]
         else:
             node = _alloc_node(S, meta, free_nodes, 0, (kx + 0.5) * vs, (ky + 0.5) * vs, (kz + 0.5) * vs)
             n_key[node] = key
             D[key] = node
             meta[M_NEW_ROOTS] += 1
+        last_key = key
+        last_root = node
         while n_state[node] == SPLIT:
             ci = 0
             if p[0] > n_center[node, 0]:
@@ -407,28 +412,29 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         n_count[node] += 1
         for a in range(3):
             n_view[node, a] += views[i, a]
-        _append_point(S, C, meta, free_chunks, node, p, covs[i], views[i])
+        _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks,
+                      node, p, covs[i], views[i])
         k = n_count[node]
         if n_flags[node, F_DIRTY] == 1:
             continue                          # a rigorous recompute is pending: it will include p
         if n_flags[node, F_FITTED] == 0:
             if k > lps[n_layer[node]]:
-                _mark_dirty(S, meta, dirty, node)   # first plane fit
+                _mark_dirty(n_flags, meta, dirty, node)   # first plane fit
             continue
         n_pending[node] += 1
         if k >= n_max:
-            _mark_dirty(S, meta, dirty, node)       # n_max: last rigorous update, then frozen
+            _mark_dirty(n_flags, meta, dirty, node)       # n_max: last rigorous update, then frozen
             continue
         if rigorous_mode or k <= n_min:
             if n_pending[node] > refit:             # rigorous below n_min / rigorous mode
-                _mark_dirty(S, meta, dirty, node)
+                _mark_dirty(n_flags, meta, dirty, node)
             continue
         if n_pending[node] > 1:
-            _mark_dirty(S, meta, dirty, node)       # statistics lack earlier points: rigorous first
+            _mark_dirty(n_flags, meta, dirty, node)       # statistics lack earlier points: rigorous first
             continue
         if n_state[node] == PLANE and n_lufa[node] >= n_ctn:
             meta[M_CTN_FORCED] += 1
-            _mark_dirty(S, meta, dirty, node)       # error accumulation bound (§VI-C 2)
+            _mark_dirty(n_flags, meta, dirty, node)       # error accumulation bound (§VI-C 2)
             continue
         n_pending[node] = 0
         ok = plane_lufa_step_nb(k, p_center[node], p_A[node], p_evals[node], p_evecs[node],
@@ -440,14 +446,14 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
             n_flags[node, F_CHANGED] = 1
             if not ok:
                 meta[M_LUFA_FAIL] += 1
-                _mark_dirty(S, meta, dirty, node)
+                _mark_dirty(n_flags, meta, dirty, node)
             elif p_evals[node, 0] >= planar_thr:
-                _mark_dirty(S, meta, dirty, node)   # may stop being planar: confirm rigorously
+                _mark_dirty(n_flags, meta, dirty, node)   # may stop being planar: confirm rigorously
             else:
-                _orient_plane(S, node)
+                _orient_plane(n_view, p_evecs, p_cov, node)
         elif p_evals[node, 0] < planar_thr:
             # non-planar leaf at max layer tracked by Welford only; it may have become planar
-            _mark_dirty(S, meta, dirty, node)
+            _mark_dirty(n_flags, meta, dirty, node)
     return N
 
 
@@ -512,7 +518,8 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
             n_count[ch] += 1
             for a in range(3):
                 n_view[ch, a] += c_view[slot, a]
-            _append_point(S, C, meta, free_chunks, ch, c_pts[slot], c_cov[slot], c_view[slot])
+            _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks,
+                          ch, c_pts[slot], c_cov[slot], c_view[slot])
             j += 1
         c = c_next[c]
     _release_points(S, C, meta, free_chunks, node)
@@ -520,7 +527,7 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
     for ci in range(8):
         ch = n_child[node, ci]
         if ch >= 0 and (n_count[ch] > lps[lay] or n_count[ch] >= n_max):
-            _mark_dirty(S, meta, dirty, ch)
+            _mark_dirty(n_flags, meta, dirty, ch)
 
 
 @njit(cache=True, nogil=True)
@@ -559,7 +566,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
         n_pending[node] = 0
         if p_evals[node, 0] < planar_thr:
             n_state[node] = PLANE
-            _orient_plane(S, node)
+            _orient_plane(n_view, p_evecs, p_cov, node)
             n_flags[node, F_CHANGED] = 1
         elif n_layer[node] < max_layer:
             _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, node)
@@ -580,16 +587,9 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
 # association (§VI-B, eq. (22); VoxelMap build_single_residual with metric neighbour lookup)
 
 @njit(cache=True, nogil=True)
-def _best_plane_in_tree(S, root, p, cov_p, fp, use_sensor, sensor, stack, av, nv):
+def _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_view, n_flags,
+                        root, p, cov_p, fp, use_sensor, sensor, stack, av, nv):
     """Best plane of one root's subtree for point p: (node, residual, sigma2, score) or node -1."""
-    n_state = S[3]
-    n_child = S[2]
-    p_center = S[12]
-    p_evals = S[14]
-    p_evecs = S[15]
-    p_cov = S[16]
-    n_view = S[11]
-    n_flags = S[18]
     sig_num = fp[P_SIGMA_NUM]
     kin = fp[P_INPLANE_K]
     best = -1
@@ -659,9 +659,14 @@ def _best_plane_in_tree(S, root, p, cov_p, fp, use_sensor, sensor, stack, av, nv
 def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
                      valid, normal, center, residual, sigma2, plane_cov):
     """Per point: own root voxel, then (if nothing matched) one neighbouring root in metric coordinates."""
+    n_child = S[2]
+    n_state = S[3]
+    n_view = S[11]
     p_center = S[12]
+    p_evals = S[14]
     p_evecs = S[15]
     p_cov = S[16]
+    n_flags = S[18]
     vs = fp[P_VOXEL]
     max_layer = ip[I_MAX_LAYER]
     stack = np.empty(8 * (max_layer + 2) + 8, dtype=np.int64)
@@ -670,6 +675,8 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
     k = np.empty(3, dtype=np.int64)
     N = points.shape[0]
     n_valid = 0
+    last_key = np.int64(-2)
+    last_root = np.int64(-1)
     for i in range(N):
         p = points[i]
         valid[i] = False
@@ -682,9 +689,17 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
         r = 0.0
         s2 = 0.0
         if key >= 0:
-            if key in D:
+            root = -1
+            if key == last_key:
+                root = last_root
+            elif key in D:
                 root = D[key]
-                best, r, s2, sc = _best_plane_in_tree(S, root, p, covs[i], fp, use_sensor, sensor, stack, av, nv)
+            last_key = key
+            last_root = root
+            if root >= 0:
+                best, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
+                                                      p_cov, n_view, n_flags, root, p, covs[i], fp,
+                                                      use_sensor, sensor, stack, av, nv)
             if best < 0:
                 # one neighbour: the face nearest to p among those beyond the quarter length
                 q = vs / 4.0
@@ -707,8 +722,9 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
                     if key2 >= 0:
                         if key2 in D:
                             root2 = D[key2]
-                            best, r, s2, sc = _best_plane_in_tree(S, root2, p, covs[i], fp,
-                                                                  use_sensor, sensor, stack, av, nv)
+                            best, r, s2, sc = _best_plane_in_tree(
+                                n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_view, n_flags,
+                                root2, p, covs[i], fp, use_sensor, sensor, stack, av, nv)
         if best >= 0:
             valid[i] = True
             n_valid += 1
