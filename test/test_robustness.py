@@ -417,3 +417,213 @@ def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, capl
     for k, text in rejected.items():
         assert any(text in m for m in msgs), f"no clear message for the cloud with a bad {text}: {msgs}"
     assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.08
+
+
+def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog):
+    """Clouds without per-point time (no undistortion) and without ring (rings derived from elevation): one
+    warning each for the whole run, every scan processed, the estimate still follows the ground truth."""
+    bare = [("scan", _copy_scan(e[1], ring=None, time=None)) if e[0] == "scan" else e for e in events]
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, bare)
+    assert len(warnings_matching(caplog, "no per-point time")) == 1
+    assert len(warnings_matching(caplog, "no ring field")) == 1
+    assert_finite(results)
+    assert len(results) >= len(rec.scans) - 1
+    ate = ate_of(results, rec.gt)["ate_rmse_m"]
+    print("no time / no ring: ATE", ate)
+    assert ate < 0.2
+
+
+def test_missing_fields_in_pointcloud2_detected():
+    """The I/O layer reports the fallbacks the pipeline warns about: no time -> Scan.time None, no ring -> None."""
+    from loglio2_ros.io.pointcloud import pointcloud2_to_scan
+
+    pts = np.random.default_rng(2).normal(size=(50, 3)) * 10
+    scan = pointcloud2_to_scan(_cloud(pts, 12.5, dtype=np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])))
+    assert scan.time is None and scan.ring is None
+    np.testing.assert_allclose(scan.points, pts.astype(np.float32))
+    assert scan.stamp == 12.5
+
+
+def test_ten_times_the_points(rec, events, baseline):
+    """Clouds with 10x the usual points (ten jittered copies) are processed; the pose stays where the clean
+    run puts it (the extra points carry the same geometry) and nothing is dropped."""
+    rng = np.random.default_rng(3)
+    scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
+    dense = list(events)
+    for i in scan_idx[20:23]:
+        s = events[i][1]
+        reps = 10
+        jitter = rng.normal(scale=0.002, size=(reps * len(s.points), 3))
+        dense[i] = ("scan", _copy_scan(s, points=np.tile(s.points, (reps, 1)) + jitter,
+                                       intensity=np.tile(s.intensity, reps), ring=np.tile(s.ring, reps),
+                                       time=np.tile(s.time, reps)))
+    pipe, results = run_events(rec, dense)
+    assert_finite(results)
+    assert len(results) == len(baseline[1])
+    d = max(np.linalg.norm(a.p - b.p) for a, b in zip(results, baseline[1]))
+    print("10x points: max position difference to the clean run", d)
+    assert d < 0.05
+    assert pipe.counters["scans_failed"] == 0
+
+
+# ------------------------------------------------------------------------------------------------ time faults
+@pytest.fixture(scope="module")
+def clean_bag(rec, tmp_path_factory):
+    path = write_bag(tmp_path_factory.mktemp("clean") / "bag", bag_items(rec))
+    pipe, results, _, _ = run_pipeline_on_bag(path, _cfg(rec), progress=False)
+    return path, pipe, results
+
+
+def test_bag_run_matches_in_memory_run(rec, clean_bag, baseline):
+    """The bag path (float32 clouds) tracks like the in-memory run: the reference of the bag cases below."""
+    _, pipe, results = clean_bag
+    assert len(results) == len(baseline[1])
+    assert pipe.counters.get("bag_messages_skipped", 0) == 0
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05
+
+
+def _restamped_items(rec, header_shift, time_shift):
+    """Clouds with header stamp = scan start + header_shift and point times = offsets + time_shift."""
+    items = bag_items(rec)
+    lid = rec.params["common.lid_topic"]
+    for k, i in enumerate(_scan_items(items, lid)):
+        s = rec.scans[k]
+        items[i] = (items[i][0], lid, _cloud(s.points, s.stamp + header_shift, time=s.time + time_shift,
+                                             ring=s.ring, intensity=s.intensity))
+    return items
+
+
+def _max_pose_diff(a, b):
+    assert len(a) == len(b)
+    dt = max(abs(x.stamp - y.stamp) for x, y in zip(a, b))
+    dp = max(np.linalg.norm(x.p - y.p) for x, y in zip(a, b))
+    return dt, dp
+
+
+def test_header_stamp_at_scan_end_detected_from_point_times(rec, clean_bag, tmp_path):
+    """A driver that stamps the header at the sweep end with negative point times (-0.1..0 s): the scan start is
+    found from the point times, and the run equals the normally stamped one."""
+    bag = write_bag(tmp_path / "end_stamped", _restamped_items(rec, PERIOD, -PERIOD))
+    pipe, results, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
+    dt, dp = _max_pose_diff(results, clean_bag[2])
+    print(f"end-stamped header: max |dt| {dt:.2e} s, max |dp| {dp:.2e} m")
+    assert dt < 1e-6 and dp < 2e-3
+    assert pipe.counters["resets"] == 0
+
+
+def test_lidar_time_offset_parameter(rec, clean_bag, tmp_path):
+    """Header stamped at the sweep end but point times counted from the start (nothing to detect):
+    `common.lidar_time_offset = -0.1` restores the clean run; without it the run is measurably worse."""
+    bag = write_bag(tmp_path / "late_header", _restamped_items(rec, PERIOD, 0.0))
+    _, fixed, _, _ = run_pipeline_on_bag(bag, _cfg(rec, **{"common.lidar_time_offset": -PERIOD}), progress=False)
+    dt, dp = _max_pose_diff(fixed, clean_bag[2])
+    assert dt < 1e-6 and dp < 2e-3
+    _, late, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
+    ate_clean = ate_of(clean_bag[2], rec.gt)["ate_rmse_m"]
+    ate_late = ate_of(late, rec.gt)["ate_rmse_m"]
+    print(f"ATE clean {ate_clean:.4f} m, header 0.1 s late without the offset {ate_late:.4f} m")
+    assert ate_late > 3 * ate_clean
+
+
+@pytest.fixture(scope="module")
+def looped_run(rec, tmp_path_factory):
+    """The bag played twice in a row (bag time goes on, header stamps jump back to the start)."""
+    items = bag_items(rec)
+    t_end = items[-1][0]
+    looped = items + [(t + t_end + 10**9, topic, msg) for t, topic, msg in items]
+    bag = write_bag(tmp_path_factory.mktemp("looped") / "bag", looped)
+    handler = _ListHandler()
+    lg = logging.getLogger("loglio2_ros")
+    old_level = lg.level
+    lg.setLevel(logging.INFO)
+    lg.addHandler(handler)
+    try:
+        pipe, results, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
+    finally:
+        lg.removeHandler(handler)
+        lg.setLevel(old_level)
+    return pipe, results, handler.records
+
+
+class _ListHandler(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.records = []
+
+    def emit(self, record):
+        self.records.append(record)
+
+
+def test_looped_bag_resets_once_with_one_log_line(clean_bag, looped_run, rec):
+    """One reset, one log line, and the second pass is exactly a fresh run of the recording."""
+    pipe, results, records = looped_run
+    assert pipe.counters["resets"] == 1
+    lines = [r for r in records if "reset" in r.getMessage().lower()]
+    assert len(lines) == 1, [r.getMessage() for r in lines]
+    n = len(clean_bag[2])
+    assert_finite(results)
+    k = next(i for i in range(1, len(results)) if results[i].stamp < results[i - 1].stamp)
+    first, second = results[:k], results[k:]
+    assert len(first) >= n - 1 and len(second) == n
+    assert ate_of(second, rec.gt)["ate_rmse_m"] < 0.05
+    dt, dp = _max_pose_diff(second, clean_bag[2])  # a clean restart: the same run again
+    assert dt < 1e-9 and dp < 1e-9
+
+
+@pytest.mark.xfail(strict=True, reason="F5 in /tmp/robustness_findings.md: the scan waiting at the reset is dropped "
+                                       "uncounted")
+def test_reset_loses_no_pending_scan_silently(clean_bag, looped_run):
+    pipe, results, _ = looped_run
+    n = len(clean_bag[2])
+    k = next(i for i in range(1, len(results)) if results[i].stamp < results[i - 1].stamp)
+    lost = n - k
+    counted = sum(v for key, v in pipe.counters.items() if "skipped" in key or "dropped" in key)
+    assert lost == 0 or counted >= lost
+
+
+def _poll(pipe):
+    poll = getattr(pipe, "poll", None)
+    return poll() if poll is not None else []
+
+
+@pytest.mark.xfail(strict=True, reason="F5 in /tmp/robustness_findings.md: a covered scan is processed only when the "
+                                       "next scan arrives")
+def test_scan_result_as_soon_as_its_imu_arrives(rec, events):
+    """Live latency: once the IMU sample covering a scan's end has been added, the scan's result is out (from
+    add_scan, or from `poll()` after add_imu) -- it does not wait for the next scan, 100 ms later."""
+    pipe = Pipeline(_cfg(rec))
+    done, late = set(), []
+    pending = []
+    for e in events[: len(events) * 2 // 3]:
+        if e[0] == "imu":
+            pipe.add_imu(e[1], e[2], e[3])
+            out = _poll(pipe)
+        else:
+            out = pipe.add_scan(e[1])
+            pending.append(e[1].stamp + float(e[1].time.max()))
+        done.update(round(r.stamp, 6) for r in out)
+        if e[0] == "imu":
+            late += [t for t in pending if t <= e[1] - 1e-9 and round(t, 6) not in done]
+            pending = [t for t in pending if t > e[1] - 1e-9 and round(t, 6) not in done]
+    assert not late, f"{len(late)} scans waited for the next scan although their IMU had arrived"
+
+
+def test_truncated_bag_processes_readable_part_and_counts_skipped(rec, clean_bag, tmp_path):
+    import shutil
+
+    src = clean_bag[0]
+    dst = tmp_path / "truncated"
+    shutil.copytree(src, dst)
+    mcap = next(dst.glob("*.mcap"))
+    size = mcap.stat().st_size
+    with open(mcap, "r+b") as f:
+        f.truncate(int(size * 0.6))
+    pipe, results, _, _ = run_pipeline_on_bag(str(dst), _cfg(rec), progress=False)
+    n = len(clean_bag[2])
+    print(f"truncated at 60 %: {len(results)}/{n} scans, skipped {pipe.counters['bag_messages_skipped']}")
+    assert 0.4 * n < len(results) < 0.75 * n
+    assert pipe.counters["bag_messages_skipped"] > 0
+    assert_finite(results)
+    dt, dp = _max_pose_diff(results, clean_bag[2][:len(results)])  # the readable part is the same run
+    assert dt < 1e-9 and dp < 1e-9
