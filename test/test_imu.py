@@ -243,6 +243,7 @@ def test_static_initialisation_m_s2_and_g(unit, caplog):
     assert abs(np.linalg.det(state.R) - 1) < 1e-12
     assert init.last_sample[0] == batch.t[-1]
     assert P.shape == (18, 18) and np.all(np.linalg.eigvalsh(P) > 0)
+    assert P[6, 6] >= 1.0  # a static-looking IMU does not prove v = 0 (constant velocity looks the same)
 
 
 def test_fast_lio_world_option():

@@ -242,8 +242,8 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     6x6 information below suppress_ratio x its largest eigenvalue are removed from A and b before the gain,
     so the state follows the prediction there and P keeps its prior variance instead of trusting a weak,
     easily biased constraint (a tunnel's axis). info['n_suppressed'] counts them (last iteration). Measured on
-    the simulated 30 s hdl32 tunnel: ATE 22.9 m with 0, 0.84 m with 1e-2; street/indoor/campus unchanged
-    (nothing suppressed there). suppress_ratio=0 gives the plain IKFoM update.
+    the simulated 30 s hdl32 tunnel (seed 1): ATE 31.3 m with 0, 3.4 m with 1e-2; street/indoor/campus
+    unchanged (nothing suppressed there). suppress_ratio=0 gives the plain IKFoM update.
 
     Fewer than `min_effective` rows at the first iteration: nothing is changed (copies of state and P are
     returned, info['skipped'] = True, info['degenerate'] = True). If the rows fall below `min_effective`

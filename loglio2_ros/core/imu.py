@@ -55,9 +55,10 @@ def initial_covariance(static: bool = True, reference: bool = False) -> np.ndarr
 
     reference=True: the reference code's P (identity, except b_g 1e-4, b_a 1e-3, g 1e-5).
     Otherwise a better-scaled prior: the world frame is *defined* by the initial pose, so p and theta get
-    1e-4 (1 cm, 0.6 deg std: gauge plus gravity-alignment error) and a static start gives v 1e-4 (1 cm/s);
-    b_g 1e-4, b_a 1e-3, g 1e-5 as in the reference. A non-static start keeps the reference v (1) and
-    raises theta to 1e-2 and b_g to 1e-3 (the biases and tilt from a moving batch are poor).
+    1e-4 (1 cm, 0.6 deg std: gauge plus gravity-alignment error); v keeps the reference 1 (m/s)^2 even for a
+    static-looking batch, because driving at constant velocity looks exactly like rest to an IMU;
+    b_g 1e-4, b_a 1e-3, g 1e-5 as in the reference. A non-static start raises theta to 1e-2 and b_g to 1e-3
+    (the biases and tilt from a moving batch are poor).
     """
     d = np.ones(DIM)
     d[9:12] = 1e-4
@@ -66,7 +67,6 @@ def initial_covariance(static: bool = True, reference: bool = False) -> np.ndarr
     if not reference:
         d[0:3] = 1e-4
         d[3:6] = 1e-4 if static else 1e-2
-        d[6:9] = 1e-4 if static else 1.0
         if not static:
             d[9:12] = 1e-3
     return np.diag(d)
