@@ -1,0 +1,566 @@
+"""`loglio2 bench peers`: ours beside KISS-ICP, RKO-LIO and GenZ-LIO on the same simulated recordings.
+
+The comparison of issue 5 ("against the peers") and issue 8 item 2: every system receives the same
+in-memory recording (`loglio2_ros.sim.generate`), in arrival order (an IMU sample at its stamp, a scan
+when its sweep ends), with the undistortion information it can use, and its *published default*
+configuration (only the sensor description — scan lines, extrinsic — is filled in where the peer asks
+for it). Each estimate is brought to the body (IMU) frame and scored with our own
+`loglio2_ros.io.trajectory.evaluate` (ATE RMSE after SE(3) alignment). Peers are optional (`pip install
+'.[bench]'`): a missing one is reported as skipped with the reason, never an error.
+
+How each peer is driven (read from its installed package source):
+- KISS-ICP (`kiss_icp.kiss_icp.KissICP`, LiDAR only): `register_frame(points, per-point time offsets)`;
+  it normalises the times to [0, 1] itself and deskews with its constant-velocity model to the sweep end.
+  `last_pose` is the LiDAR pose at the sweep end; body pose = T_WL T_LI^-1. Config: `load_config(None)`.
+- RKO-LIO (`rko_lio.lio.LIO`, LiDAR-inertial): `add_imu_measurement(acc, gyro, t_ns, extrinsic_imu2base=I)`
+  and `register_scan(points, absolute per-point t_ns, extrinsic_lidar2base=T_IL, start_ns, end_ns)`, with
+  the base frame = the IMU, so `pose()` is the body pose; IMU fed up to the sweep end, as its sequencer does.
+  Config: `LIOConfig()`.
+- GenZ-LIO (`genz_lio.GenZLIO`, LiDAR-inertial): its own `_ScanBuffer` pairs the scans (stamp + per-point
+  offsets in s, rings, intensities) with the IMU exactly as its rosbag reader does, then
+  `register_scan(..., timing_prepared=True)`; `Result.pose` is the body pose. Config: the packaged
+  `configs/default/<velodyne|ouster>.yaml` with `preprocess.scan_line` and `mapping.extrinsic_t/_r` set
+  from the recording (the file says these are placeholders to fill in).
+
+Absolute times handed to the LiDAR-inertial peers are shifted by `EPOCH_S` (a plausible Unix time, as a
+driver would stamp them) and shifted back before scoring.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+PEERS = ("kiss-icp", "rko-lio", "genz-lio")
+_MODULES = {"kiss-icp": "kiss_icp", "rko-lio": "rko_lio", "genz-lio": "genz_lio"}
+EPOCH_S = 1_700_000_000  # integer seconds added to the sim clock for peers that expect absolute stamps
+DIVERGED_M = 2.0         # the tunnel bound of issue 5: an ATE max beyond this counts as a divergence
+
+__all__ = ["PEERS", "SystemRun", "peer_status", "arrival_order", "scan_end", "body_from_lidar_poses", "run_ours",
+           "run_kiss_icp", "run_rko_lio", "run_genz_lio", "score", "compare_on", "format_table", "run_cli"]
+
+
+@dataclass
+class SystemRun:
+    """One system's trajectory on one recording: body poses at the sweep ends (sim clock) and costs."""
+
+    name: str
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    quat: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    scan_ms: List[float] = field(default_factory=list)   # wall time of each scan's registration call
+    wall_s: float = 0.0                                  # wall time of the whole feed loop (IMU included)
+    scans_in: int = 0
+    skipped: int = 0        # scans that produced no pose (initialisation, rejected input, too few points)
+    errors: int = 0         # exceptions raised by the system (scan dropped)
+    nonfinite: int = 0      # poses with NaN/inf (dropped before scoring)
+    skipped_reason: Optional[str] = None   # set when the system could not run at all (not installed ...)
+    config: dict = field(default_factory=dict)
+    inputs: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers shared by all systems
+# ----------------------------------------------------------------------------------------------
+def peer_status(name: str) -> Tuple[bool, str]:
+    """(installed, reason-or-version) for a peer name of `PEERS`; imports nothing heavy if absent."""
+    if name not in _MODULES:
+        raise ValueError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+    mod = _MODULES[name]
+    if importlib.util.find_spec(mod) is None:
+        return False, f"{name} is not installed (pip install {name}, or pip install '.[bench]')"
+    try:
+        from importlib.metadata import version
+
+        return True, version(name)
+    except Exception:  # pragma: no cover - metadata missing but importable
+        return True, "unknown version"
+
+
+def arrival_order(rec) -> Iterator[Tuple[str, int]]:
+    """('imu', j) / ('scan', k) events as a driver would deliver them: a scan when its sweep ends,
+    after every IMU sample stamped at or before that instant (same rule as `replay.run_pipeline_on_recording`)."""
+    imu_t = rec.imu.t
+    ends = np.array([scan_end(s) for s in rec.scans])
+    upto = np.searchsorted(imu_t, ends, side="right")
+    j = 0
+    for k, u in enumerate(upto):
+        while j < u:
+            yield "imu", j
+            j += 1
+        yield "scan", k
+    while j < len(imu_t):
+        yield "imu", j
+        j += 1
+
+
+def scan_end(scan) -> float:
+    """Sweep end on the sim clock: stamp + last per-point offset."""
+    if scan.time is not None and len(scan.time):
+        return float(scan.stamp + np.nanmax(scan.time))
+    return float(scan.stamp)
+
+
+def _finite_points(scan):
+    """Points, per-point offsets, rings, intensities with non-finite points removed (count returned)."""
+    ok = np.isfinite(scan.points).all(axis=1)
+    if scan.time is not None:
+        ok &= np.isfinite(scan.time)
+    pts = np.ascontiguousarray(scan.points[ok], dtype=np.float64)
+    times = None if scan.time is None else np.ascontiguousarray(scan.time[ok], dtype=np.float64)
+    ring = None if scan.ring is None else scan.ring[ok]
+    inten = None if scan.intensity is None else scan.intensity[ok]
+    return pts, times, ring, inten, int((~ok).sum())
+
+
+def _T(R, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _T_IL(rec) -> np.ndarray:
+    """LiDAR pose in the IMU frame (maps LiDAR-frame points to the IMU frame)."""
+    R_LI, t_LI = rec.extrinsic
+    return _T(np.asarray(R_LI, float), np.asarray(t_LI, float))
+
+
+def body_from_lidar_poses(T_WL: np.ndarray, extrinsic) -> np.ndarray:
+    """Body (IMU) poses from LiDAR poses: T_WB = T_WL T_IL^-1, for (4,4) or (N,4,4) T_WL.
+
+    A LiDAR-only system's world is its first LiDAR frame, not the first body frame; the difference is
+    a constant rigid transform on the left, which the SE(3) alignment of the ATE absorbs.
+    """
+    R_LI, t_LI = extrinsic
+    T_LI_inv = np.linalg.inv(_T(np.asarray(R_LI, float), np.asarray(t_LI, float)))
+    return np.asarray(T_WL, float) @ T_LI_inv
+
+
+def _poses_to_arrays(run: SystemRun, stamps: List[float], poses: List[np.ndarray]) -> None:
+    """Fill run.t/xyz/quat from 4x4 body poses, dropping (and counting) non-finite ones."""
+    from loglio2_ros.core.so3 import project_to_so3, quat_from_matrix
+
+    t_out, xyz, quat = [], [], []
+    for t, T in zip(stamps, poses):
+        T = np.asarray(T, float)
+        if not np.isfinite(T).all():
+            run.nonfinite += 1
+            continue
+        t_out.append(t)
+        xyz.append(T[:3, 3].copy())
+        quat.append(quat_from_matrix(project_to_so3(T[:3, :3])))
+    run.t = np.asarray(t_out, float)
+    run.xyz = np.asarray(xyz, float).reshape(-1, 3)
+    run.quat = np.asarray(quat, float).reshape(-1, 4)
+
+
+# ----------------------------------------------------------------------------------------------
+# ours
+# ----------------------------------------------------------------------------------------------
+def run_ours(rec, cfg=None, mode: Optional[str] = None, name: Optional[str] = None) -> SystemRun:
+    """Our pipeline on the recording (`replay.run_pipeline_on_recording`), config = `rec.params`."""
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.replay import run_pipeline_on_recording
+
+    if cfg is None:
+        flat = dict(rec.params)
+        if mode:
+            flat["odometry.mode"] = mode
+        cfg = Config.from_flat(flat, source="recording params")
+    pipeline, results, wall = run_pipeline_on_recording(rec, cfg)
+    run = SystemRun(name=name or f"loglio2_ros ({pipeline.mode})")
+    run.scans_in = len(rec.scans)
+    run.wall_s = float(wall)
+    run.scan_ms = [float(r.timings_ms.get("total", np.nan)) for r in results]
+    run.skipped = run.scans_in - len(results)
+    poses = [_T(r.R, r.p) for r in results]
+    _poses_to_arrays(run, [float(r.stamp) for r in results], poses)
+    run.config = {"source": "recording params (loglio2 sim params.yaml)", "mode": pipeline.mode}
+    run.inputs = "raw points, per-point time offsets, rings, IMU 200 Hz, extrinsic (LiDAR-inertial)"
+    run.extra = {"degenerate_scans": int(pipeline.counters.get("degenerate_scans", 0)),
+                 "resets": int(pipeline.counters.get("resets", 0)),
+                 "timing_ms": {s: _mean_p95(v) for s, v in pipeline.timings.items()}}
+    return run
+
+
+def _mean_p95(values) -> dict:
+    a = np.asarray([v for v in values if np.isfinite(v)], float)
+    if a.size == 0:
+        return {"mean": None, "p95": None}
+    return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95))}
+
+
+# ----------------------------------------------------------------------------------------------
+# KISS-ICP
+# ----------------------------------------------------------------------------------------------
+def run_kiss_icp(rec) -> SystemRun:
+    """KISS-ICP (LiDAR only) with `load_config(None)` (voxel 1.0 m = max_range / 100, deskew on)."""
+    run = SystemRun(name="KISS-ICP")
+    ok, why = peer_status("kiss-icp")
+    if not ok:
+        run.skipped_reason = why
+        return run
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)
+    odom = KissICP(config=config)
+    stamps, poses = [], []
+    run.scans_in = len(rec.scans)
+    t_loop = time.perf_counter()
+    for scan in rec.scans:
+        pts, times, _, _, _ = _finite_points(scan)
+        if len(pts) == 0:
+            run.skipped += 1
+            continue
+        ts = times if times is not None else np.zeros(0)
+        t0 = time.perf_counter()
+        try:
+            odom.register_frame(pts, ts)
+        except Exception as e:  # a peer failing is a measured result, not a crash of the benchmark
+            run.errors += 1
+            log.warning("KISS-ICP raised on scan at %.2f s: %s", scan.stamp, e)
+            continue
+        run.scan_ms.append((time.perf_counter() - t0) * 1e3)
+        stamps.append(scan_end(scan))
+        poses.append(body_from_lidar_poses(odom.last_pose, rec.extrinsic))
+    run.wall_s = time.perf_counter() - t_loop
+    _poses_to_arrays(run, stamps, poses)
+    run.config = {"source": "kiss_icp.config.load_config(None) (published defaults)",
+                  **json.loads(config.model_dump_json())}
+    run.inputs = "raw points (LiDAR frame), per-point time offsets (normalised by KISS-ICP); no IMU"
+    return run
+
+
+# ----------------------------------------------------------------------------------------------
+# RKO-LIO
+# ----------------------------------------------------------------------------------------------
+def run_rko_lio(rec) -> SystemRun:
+    """RKO-LIO with `LIOConfig()` defaults, base frame = IMU (extrinsic_imu2base = I, lidar2base = T_IL)."""
+    run = SystemRun(name="RKO-LIO")
+    ok, why = peer_status("rko-lio")
+    if not ok:
+        run.skipped_reason = why
+        return run
+    from rko_lio.config import LIOConfig
+    from rko_lio.lio import LIO
+    try:
+        from rko_lio.rko_lio_pybind import InputError
+    except ImportError:  # pragma: no cover - older bindings
+        InputError = RuntimeError
+
+    config = LIOConfig()
+    lio = LIO(config)
+    T_imu2base = np.eye(4)
+    T_lidar2base = _T_IL(rec)
+    imu = rec.imu
+    acc = np.asarray(imu.acc, float)
+    if bool(getattr(rec, "meta", {}).get("imu_in_g", False)):
+        acc = acc * 9.80665   # RKO-LIO expects m/s^2
+    epoch_ns = EPOCH_S * 1_000_000_000
+    imu_ns = epoch_ns + np.round(np.asarray(imu.t, float) * 1e9).astype(np.int64)
+    stamps, poses = [], []
+    run.scans_in = len(rec.scans)
+    t_loop = time.perf_counter()
+    for kind, i in arrival_order(rec):
+        if kind == "imu":
+            lio.add_imu_measurement(acc[i], imu.gyro[i], int(imu_ns[i]), extrinsic_imu2base=T_imu2base)
+            continue
+        scan = rec.scans[i]
+        pts, times, _, _, _ = _finite_points(scan)
+        if len(pts) == 0 or times is None:
+            run.skipped += 1
+            continue
+        t_ns = epoch_ns + np.round((scan.stamp + times) * 1e9).astype(np.int64)
+        t0 = time.perf_counter()
+        try:
+            lio.register_scan(pts, t_ns, extrinsic_lidar2base=T_lidar2base,
+                              start_time_ns=int(t_ns.min()), end_time_ns=int(t_ns.max()))
+        except InputError as e:   # RKO-LIO's own "dropping scan" path
+            run.skipped += 1
+            log.info("RKO-LIO dropped the scan at %.2f s: %s", scan.stamp, e)
+            continue
+        except Exception as e:
+            run.errors += 1
+            log.warning("RKO-LIO raised on scan at %.2f s: %s", scan.stamp, e)
+            continue
+        run.scan_ms.append((time.perf_counter() - t0) * 1e3)
+        stamps.append(int(t_ns.max()) - epoch_ns)
+        poses.append(np.asarray(lio.pose()).copy())
+    run.wall_s = time.perf_counter() - t_loop
+    _poses_to_arrays(run, [s * 1e-9 for s in stamps], poses)
+    run.config = {"source": "rko_lio.config.LIOConfig() (published defaults)", **config.to_dict(),
+                  "extrinsic_imu2base": "identity (base = IMU)", "extrinsic_lidar2base": "T_IL of the recording"}
+    run.inputs = ("raw points (LiDAR frame), absolute per-point stamps in ns, IMU 200 Hz in m/s^2 up to the "
+                  "sweep end, extrinsics")
+    return run
+
+
+# ----------------------------------------------------------------------------------------------
+# GenZ-LIO
+# ----------------------------------------------------------------------------------------------
+def _genz_default_yaml(rec) -> Path:
+    from genz_lio.packaged_configs import _config_root
+
+    layout = str(getattr(rec, "meta", {}).get("layout", "velodyne"))
+    sensor = "ouster" if "ouster" in layout or str(rec.meta.get("lidar", "")).startswith("os") else "velodyne"
+    return _config_root() / "default" / f"{sensor}.yaml"
+
+
+def run_genz_lio(rec) -> SystemRun:
+    """GenZ-LIO with its packaged default YAML for the sensor family, scan lines and extrinsic filled in."""
+    run = SystemRun(name="GenZ-LIO")
+    ok, why = peer_status("genz-lio")
+    if not ok:
+        run.skipped_reason = why
+        return run
+    import warnings
+
+    import genz_lio
+    from genz_lio.genz_lio_pybind import _ScanBuffer
+
+    path = _genz_default_yaml(rec)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # the file's ROS-only sections (common, publish) are reported as unknown
+        config = genz_lio.load_config(path)
+    n_rings = int(rec.meta.get("n_rings") or (int(rec.scans[0].ring.max()) + 1))
+    config.preprocess.scan_line = n_rings
+    R_LI, t_LI = rec.extrinsic
+    config.mapping.extrinsic_t = np.asarray(t_LI, float)
+    config.mapping.extrinsic_r = np.asarray(R_LI, float)
+    if rec.model is not None and getattr(rec.model, "rate_hz", None):
+        config.preprocess.scan_rate = int(round(rec.model.rate_hz))
+    odom = genz_lio.GenZLIO(config)
+    buffer = _ScanBuffer(config.preprocess)
+    imu = rec.imu
+    acc = np.asarray(imu.acc, float)
+    t_imu = np.asarray(imu.t, float) + EPOCH_S
+    stamps, poses = [], []
+    run.scans_in = len(rec.scans)
+    popped = 0
+    t_loop = time.perf_counter()
+
+    def drain():
+        nonlocal popped
+        while True:
+            bundle = buffer.pop()
+            if bundle is None:
+                return
+            popped += 1
+            points, begin, end, imu_rows, times, intens, rings, _ = bundle
+            if len(imu_rows) == 0:
+                run.skipped += 1
+                continue
+            t0 = time.perf_counter()
+            try:
+                res = odom.register_scan(points, begin, end, imu_rows, timestamps=times, intensities=intens,
+                                         rings=rings, timing_prepared=True)
+            except Exception as e:
+                run.errors += 1
+                log.warning("GenZ-LIO raised on the scan ending at %.2f s: %s", end - EPOCH_S, e)
+                continue
+            run.scan_ms.append((time.perf_counter() - t0) * 1e3)
+            if not res.valid:
+                run.skipped += 1
+                continue
+            stamps.append(float(res.timestamp) - EPOCH_S)
+            poses.append(np.asarray(res.pose).copy())
+
+    for kind, i in arrival_order(rec):
+        if kind == "imu":
+            event = buffer.push_imu(np.array([[t_imu[i], *acc[i], *imu.gyro[i]]]))
+        else:
+            scan = rec.scans[i]
+            pts, times, ring, inten, _ = _finite_points(scan)
+            if len(pts) == 0:
+                run.skipped += 1
+                continue
+            event = buffer.push_scan(pts, float(scan.stamp) + EPOCH_S, times,
+                                     None if inten is None else np.asarray(inten, np.float32),
+                                     None if ring is None else np.asarray(ring, np.float64))
+            if event == 3:
+                run.skipped += 1
+        drain()
+    drain()
+    run.skipped += int(buffer.pending_scans)   # scans left without IMU coverage at the end
+    run.wall_s = time.perf_counter() - t_loop
+    _poses_to_arrays(run, stamps, poses)
+    cfg = {"source": f"genz_lio packaged configs/default/{path.name} (published defaults)",
+           "overrides": {"preprocess.scan_line": n_rings, "preprocess.scan_rate": config.preprocess.scan_rate,
+                         "mapping.extrinsic_t/r": "T_IL of the recording"},
+           "max_threads": int(config.max_threads)}
+    run.config = cfg
+    run.inputs = ("raw points (LiDAR frame), header stamp + per-point offsets in s, rings, intensities, "
+                  "IMU 200 Hz (paired by GenZ-LIO's own ScanBuffer), extrinsic")
+    return run
+
+
+RUNNERS: Dict[str, Callable] = {"kiss-icp": run_kiss_icp, "rko-lio": run_rko_lio, "genz-lio": run_genz_lio}
+
+
+# ----------------------------------------------------------------------------------------------
+# scoring and the comparison
+# ----------------------------------------------------------------------------------------------
+def score(run: SystemRun, gt) -> dict:
+    """ATE (SE(3)-aligned, body frame) and cost of one run; None metrics when it produced < 3 poses."""
+    from loglio2_ros.io.trajectory import Trajectory, TrajectoryError, align_umeyama, evaluate, interpolate
+
+    out = {"system": run.name, "scans": run.scans_in, "poses": int(len(run.t)), "skipped": run.skipped,
+           "errors": run.errors, "nonfinite": run.nonfinite,
+           "ms_per_scan": _mean_p95(run.scan_ms),
+           "wall_ms_per_scan": (1e3 * run.wall_s / run.scans_in) if run.scans_in else None,
+           "ate_rmse_m": None, "ate_max_m": None, "end_err_m": None, "coverage": None, "diverged": None,
+           "config": run.config, "inputs": run.inputs, **({"extra": run.extra} if run.extra else {})}
+    if run.skipped_reason:
+        out["skipped_reason"] = run.skipped_reason
+        return out
+    gtt = gt if isinstance(gt, Trajectory) else Trajectory(*[np.asarray(a, float) for a in gt])
+    est = Trajectory(run.t, run.xyz, run.quat)
+    try:
+        m = evaluate(gtt, est)
+    except TrajectoryError as e:
+        out["failure"] = str(e)
+        out["diverged"] = True
+        return out
+    ok, gxyz, _ = interpolate(gtt, est.t, 0.02)
+    R, t = align_umeyama(gxyz[ok], est.xyz[ok])
+    end_err = float(np.linalg.norm(R @ est.xyz[ok][-1] + t - gxyz[ok][-1]))
+    out.update({"ate_rmse_m": m["ate_rmse_m"], "ate_max_m": m["ate_max_m"], "end_err_m": end_err,
+                "rel_drift_pct": m["rel_drift_pct"], "coverage": m["coverage"], "path_length_m": m["path_length_m"],
+                "diverged": bool(m["ate_max_m"] > DIVERGED_M)})
+    # failures: exceptions, non-finite poses and scans lost after the system had started
+    out["failures"] = int(run.errors + run.nonfinite)
+    return out
+
+
+def compare_on(rec, peers: Sequence[str] = PEERS, ours_modes: Sequence[str] = ("loglio2",),
+               progress: Optional[Callable[[str], None]] = None) -> List[dict]:
+    """Ours (each mode) and every peer on one recording, one after the other in this process."""
+    rows = []
+    for mode in ours_modes:
+        if progress:
+            progress(f"loglio2_ros ({mode})")
+        rows.append(score(run_ours(rec, mode=mode), rec.gt))
+    for name in peers:
+        if name not in RUNNERS:
+            raise ValueError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+        ok, why = peer_status(name)
+        if not ok:
+            log.warning("skipping %s: %s", name, why)
+        elif progress:
+            progress(name)
+        rows.append(score(RUNNERS[name](rec), rec.gt))
+    return rows
+
+
+def _fmt(v, spec=".3f"):
+    return "-" if v is None else format(v, spec)
+
+
+def format_table(results: Dict[str, List[dict]]) -> str:
+    """Plain-text table: one block per recording, one line per system."""
+    head = (f"{'recording':<22} {'system':<22} {'ATE rmse':>9} {'ATE max':>9} {'end err':>8} "
+            f"{'ms/scan':>8} {'p95':>7} {'poses':>9} {'skip':>5} {'fail':>5}  note")
+    lines = [head, "-" * len(head)]
+    for key, rows in results.items():
+        for r in rows:
+            ms = r["ms_per_scan"] or {}
+            note = r.get("skipped_reason") or r.get("failure") or ("DIVERGED" if r.get("diverged") else "")
+            lines.append(f"{key:<22} {r['system']:<22} {_fmt(r['ate_rmse_m']):>9} {_fmt(r['ate_max_m']):>9} "
+                         f"{_fmt(r['end_err_m'], '.2f'):>8} {_fmt(ms.get('mean'), '.1f'):>8} "
+                         f"{_fmt(ms.get('p95'), '.1f'):>7} {r['poses']:>4}/{r['scans']:<4} {r['skipped']:>5} "
+                         f"{r.get('failures', 0):>5}  {note}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _warm_up_ours() -> float:
+    """Compile / load our numba kernels on a tiny recording so the timed runs carry no JIT."""
+    from loglio2_ros.sim import generate
+
+    rec = generate("street", seed=123, duration=1.5, lidar="hdl32")
+    t0 = time.perf_counter()
+    run_ours(rec)
+    return time.perf_counter() - t0
+
+
+def run_cli(args) -> int:
+    """`loglio2 bench peers [--json FILE] [--scenes street,tunnel] [--duration 30]`."""
+    from loglio2_ros.sim import generate
+
+    scenes = [s.strip() for s in str(getattr(args, "scenes", None) or "street,tunnel").split(",") if s.strip()]
+    duration = float(getattr(args, "duration", None) or 30.0)
+    lidar = getattr(args, "lidar", None) or "hdl32"
+    seed = int(getattr(args, "seed", None) or 0)
+    peers_arg = getattr(args, "peers", None)
+    peers_arg = ",".join(PEERS) if peers_arg is None else str(peers_arg)
+    peers = [p.strip() for p in peers_arg.split(",") if p.strip() and p.strip() != "none"]
+    modes = [m.strip() for m in str(getattr(args, "modes", None) or "loglio2").split(",") if m.strip()]
+    status = {}
+    for p in peers:
+        ok, why = peer_status(p)
+        status[p] = {"installed": ok, "detail": why}
+        print(f"{p:<9} {'installed ' + why if ok else 'SKIPPED: ' + why}", flush=True)
+    report = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
+              "duration_s": duration, "lidar": lidar, "seed": seed, "peers": status,
+              "divergence_threshold_m": DIVERGED_M, "recordings": {}}
+    report["ours_warmup_s"] = _warm_up_ours()
+    print(f"our JIT warm-up (not in the timings): {report['ours_warmup_s']:.1f} s", flush=True)
+    table_in = {}
+    for scene in scenes:
+        t0 = time.perf_counter()
+        rec = generate(scene, seed=seed, duration=duration, lidar=lidar)
+        key = f"{scene}/{lidar}/{duration:.0f}s"
+        print(f"{key}: simulated in {time.perf_counter() - t0:.1f} s, {len(rec.scans)} scans, "
+              f"path {rec.meta.get('path_length_m', float('nan')):.0f} m", flush=True)
+        rows = compare_on(rec, peers=peers, ours_modes=modes, progress=lambda n: print(f"  running {n} ...", flush=True))
+        report["recordings"][key] = {"scene": scene, "lidar": lidar, "seed": seed, "duration_s": duration,
+                                     "path_length_m": rec.meta.get("path_length_m"), "systems": rows}
+        table_in[key] = rows
+        del rec
+    print()
+    print(format_table(table_in))
+    if getattr(args, "json", None):
+        Path(args.json).write_text(json.dumps(report, indent=2, default=_json_default))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    return str(o)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m loglio2_ros.bench.peers", description=__doc__.split("\n")[0])
+    p.add_argument("--json")
+    p.add_argument("--scenes", default="street,tunnel")
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--lidar", default="hdl32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--peers", default=",".join(PEERS), help="comma list of %s, or none" % ", ".join(PEERS))
+    p.add_argument("--modes", default="loglio2", help="our modes to run beside them (comma list)")
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(name)s: %(message)s")
+    return run_cli(p.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""The peers harness (`loglio2 bench peers`): event order, frame conversion, scoring, our side, each peer.
+
+A peer that is not installed is skipped with the reason (pip install '.[bench]'); everything else runs
+on a tiny simulated street (3 s, 900 columns) so the file stays fast.
+"""
+import json
+import types
+
+import numpy as np
+import pytest
+
+from loglio2_ros.bench import accuracy as A
+from loglio2_ros.bench import peers as P
+from loglio2_ros.core import so3
+from loglio2_ros.sim import generate
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    # 1 s at rest (IMU initialisation), then ~2 m of driving; 900 columns keep every system fast
+    return generate("street", seed=0, duration=3.0, lidar="hdl32", n_cols=900, t_rest=1.0)
+
+
+def _helix_gt(duration=10.0, rate=200.0):
+    t = np.arange(int(duration * rate) + 1) / rate
+    xyz = np.stack([5 * np.cos(0.4 * t), 5 * np.sin(0.4 * t), 0.3 * t], axis=1)
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (t.size, 1))
+    return t, xyz, quat
+
+
+def test_arrival_order_is_driver_order(tiny):
+    events = list(P.arrival_order(tiny))
+    imu_seen = [i for k, i in events if k == "imu"]
+    scans_seen = [i for k, i in events if k == "scan"]
+    assert imu_seen == list(range(len(tiny.imu.t)))
+    assert scans_seen == list(range(len(tiny.scans)))
+    # brute force: before scan k exactly the IMU samples stamped at or before its sweep end were delivered
+    delivered = 0
+    for kind, i in events:
+        if kind == "imu":
+            delivered += 1
+            continue
+        end = tiny.scans[i].stamp + tiny.scans[i].time.max()
+        assert delivered == int(np.sum(tiny.imu.t <= end))
+        assert P.scan_end(tiny.scans[i]) == pytest.approx(end, abs=1e-12)
+
+
+def test_body_from_lidar_poses_recovers_the_exact_body_pose(tiny):
+    t = np.array([P.scan_end(s) for s in tiny.scans])
+    R_WL, p_WL = tiny.lidar_pose(t)
+    T_WL = np.tile(np.eye(4), (t.size, 1, 1))
+    T_WL[:, :3, :3], T_WL[:, :3, 3] = R_WL, p_WL
+    body = P.body_from_lidar_poses(T_WL, tiny.extrinsic)
+    st = tiny.trajectory.evaluate(t)
+    np.testing.assert_allclose(body[:, :3, 3], st.p, atol=1e-9)
+    np.testing.assert_allclose(body[:, :3, :3], st.R, atol=1e-9)
+    # the lever arm is not negligible: LiDAR positions are |t_LI| away from the body positions
+    assert np.allclose(np.linalg.norm(p_WL - st.p, axis=1), np.linalg.norm(tiny.extrinsic[1]))
+
+
+def test_score_against_closed_forms():
+    gt = _helix_gt()
+    t_est = np.arange(0.05, 9.9, 0.1)
+    k = np.searchsorted(gt[0], t_est)
+    # exact positions at the estimate stamps (linear interpolation of the helix samples is < 1e-5 m off)
+    xyz = np.stack([5 * np.cos(0.4 * t_est), 5 * np.sin(0.4 * t_est), 0.3 * t_est], axis=1)
+    R0, t0 = so3.exp(np.array([0.1, -0.3, 1.2])), np.array([3.0, -2.0, 0.5])
+    poses = [P._T(R0, R0 @ p + t0) for p in xyz]
+
+    run = P.SystemRun(name="rigid", scans_in=len(t_est), scan_ms=[1.0, 3.0])
+    P._poses_to_arrays(run, list(t_est), poses)
+    row = P.score(run, gt)
+    assert row["ate_rmse_m"] < 1e-4 and row["end_err_m"] < 1e-4 and row["diverged"] is False
+    assert row["ms_per_scan"]["mean"] == pytest.approx(2.0)
+    assert row["poses"] == len(t_est) == k.size
+
+    d = 0.2   # alternating +-d along z (zero mean, uncorrelated with the path): ATE RMSE = d
+    bumped = [P._T(R0, R0 @ (p + d * (-1) ** i * np.array([0, 0, 1.0])) + t0) for i, p in enumerate(xyz)]
+    run = P.SystemRun(name="bumped", scans_in=len(t_est))
+    P._poses_to_arrays(run, list(t_est), bumped)
+    row = P.score(run, gt)
+    assert row["ate_rmse_m"] == pytest.approx(d, rel=0.03)
+
+    far = [P._T(R0, R0 @ (p + (3.0 * np.array([1.0, 0, 0]) if i > 80 else 0)) + t0) for i, p in enumerate(xyz)]
+    far[5] = np.full((4, 4), np.nan)  # a NaN pose is counted and dropped, not scored
+    run = P.SystemRun(name="jump", scans_in=len(t_est))
+    P._poses_to_arrays(run, list(t_est), far)
+    row = P.score(run, gt)
+    assert row["nonfinite"] == 1 and row["failures"] == 1 and row["poses"] == len(t_est) - 1
+    assert row["ate_max_m"] > P.DIVERGED_M and row["diverged"] is True
+
+    run = P.SystemRun(name="late", scans_in=3)     # stamps outside the ground truth: a failure, not a crash
+    P._poses_to_arrays(run, [100.0, 100.1, 100.2], poses[:3])
+    row = P.score(run, gt)
+    assert row["ate_rmse_m"] is None and "failure" in row and row["diverged"] is True
+
+
+def test_our_side_of_the_harness(tiny):
+    run = P.run_ours(tiny)
+    row = P.score(run, tiny.gt)
+    ends = np.array([P.scan_end(s) for s in tiny.scans])
+    assert row["poses"] >= len(tiny.scans) - 2 and row["failures"] == 0
+    assert np.abs(run.t[:, None] - ends[None, :]).min(axis=1).max() < 1e-9   # stamps are sweep ends
+    assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.05
+    ms = np.asarray(run.scan_ms)
+    assert np.all(np.isfinite(ms)) and np.all(ms > 0)
+    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.core.config import Config
+
+    _, results, _ = run_pipeline_on_recording(tiny, Config.from_flat(tiny.params))
+    assert row["ate_rmse_m"] == pytest.approx(ate_of(results, tiny.gt)["ate_rmse_m"], rel=1e-6)
+
+
+@pytest.mark.parametrize("peer", P.PEERS)
+def test_peer_plumbing(tiny, peer):
+    ok, why = P.peer_status(peer)
+    if not ok:
+        print(f"skipping {peer}: {why}")
+        pytest.skip(why)
+    run = P.RUNNERS[peer](tiny)
+    row = P.score(run, tiny.gt)
+    n = len(tiny.scans)
+    assert run.skipped_reason is None and run.errors == 0 and run.nonfinite == 0
+    assert row["poses"] >= 0.8 * n, row
+    ends = np.array([P.scan_end(s) for s in tiny.scans])
+    # every pose is stamped at a sweep end of the sim clock (epoch shift undone, no off-by-a-scan)
+    assert np.abs(run.t[:, None] - ends[None, :]).min(axis=1).max() < 1e-5
+    # a wrong frame, time base or extrinsic shows up as metres here; these 3 s are easy for all of them
+    assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.5, row
+    assert row["ms_per_scan"]["mean"] > 0
+    assert row["config"].get("source")
+
+
+def test_unknown_peer_is_refused(tiny):
+    with pytest.raises(ValueError, match="unknown peer"):
+        P.peer_status("loam")
+    with pytest.raises(ValueError, match="unknown peer"):
+        P.compare_on(tiny, peers=["loam"], ours_modes=())
+
+
+def test_cli_writes_table_and_json_with_ours_only(tmp_path, capsys):
+    out = tmp_path / "peers.json"
+    args = types.SimpleNamespace(json=str(out), scenes="street", duration=2.0, peers="none", seed=0)
+    assert P.run_cli(args) == 0
+    rep = json.loads(out.read_text())
+    (key, recd), = rep["recordings"].items()
+    assert key == "street/hdl32/2s" and len(recd["systems"]) == 1
+    row = recd["systems"][0]
+    assert row["system"].startswith("loglio2_ros") and row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.1
+    assert "loglio2_ros (loglio2)" in capsys.readouterr().out
+
+
+def test_accuracy_targets_and_ordering_logic():
+    def row(ate, mx=None, deg=0):
+        return {"ate_rmse_m": ate, "ate_max_m": mx if mx is not None else ate, "poses": 10, "nan_poses": 0,
+                "ms_per_scan": {"mean": 1.0}, "extra": {"degenerate_scans": deg}}
+
+    table = {"street/hdl32": {"loglio2": row(0.10), "log2i": row(0.12), "pvlio": row(0.20)},
+             "tunnel/hdl32": {"loglio2": row(0.5, 1.5, 7), "log2i": row(0.6, 2.5), "pvlio": row(0.4, 1.0)}}
+    ck = A.check_targets("street/hdl32", table["street/hdl32"])
+    assert ck["loglio2"]["ok"] and ck["log2i"]["ok"] and not ck["pvlio"]["ok"]
+    ck = A.check_targets("tunnel/hdl32", table["tunnel/hdl32"])
+    assert ck["loglio2"]["ok"] and not ck["log2i"]["ok"] and ck["loglio2"]["degenerate_scans"] == 7
+    order = A.check_ordering(table)
+    assert order["mean_ate_rmse_m"]["loglio2"] == pytest.approx(0.30)
+    assert order["mean_ate_rmse_m"]["pvlio"] == pytest.approx(0.30)
+    assert order["loglio2_le_pvlio"] is True and order["log2i_le_pvlio"] is False
+    assert order["per_recording_wins_vs_pvlio"] == {"loglio2": "1/2", "log2i": "1/2"}
+    assert "street/hdl32" in A.format_table(table, {k: A.check_targets(k, v) for k, v in table.items()}, order)
