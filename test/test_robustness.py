@@ -282,7 +282,6 @@ def test_two_pipelines_in_one_process_share_nothing(rec, events, baseline, movin
 
 
 # ------------------------------------------------------------------------------------------------ cloud faults
-@pytest.mark.xfail(strict=True, reason="F4 in /tmp/robustness_findings.md: a skipped scan consumes the next scan's IMU")
 def test_empty_and_all_nan_scans_skipped_without_trace(rec, events, baseline):
     """An empty cloud and an all-NaN cloud arriving between two good scans are skipped and counted, and leave
     no trace: they must not eat the IMU samples of the next scan (trajectory bit-identical to the clean run)."""
@@ -569,8 +568,6 @@ def test_looped_bag_resets_once_with_one_log_line(clean_bag, looped_run, rec):
     assert dt < 1e-9 and dp < 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="F5 in /tmp/robustness_findings.md: the scan waiting at the reset is dropped "
-                                       "uncounted")
 def test_reset_loses_no_pending_scan_silently(clean_bag, looped_run):
     pipe, results, _ = looped_run
     n = len(clean_bag[2])
@@ -585,8 +582,6 @@ def _poll(pipe):
     return poll() if poll is not None else []
 
 
-@pytest.mark.xfail(strict=True, reason="F5 in /tmp/robustness_findings.md: a covered scan is processed only when the "
-                                       "next scan arrives")
 def test_scan_result_as_soon_as_its_imu_arrives(rec, events):
     """Live latency: once the IMU sample covering a scan's end has been added, the scan's result is out (from
     add_scan, or from `poll()` after add_imu) -- it does not wait for the next scan, 100 ms later."""
