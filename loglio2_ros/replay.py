@@ -163,6 +163,7 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
         for kind, rec in records:
             if kind == "imu":
                 pipeline.add_imu(*rec)
+                results.extend(pipeline.poll())
             else:
                 results.extend(pipeline.add_scan(rec))
                 if bar is not None:
@@ -196,13 +197,14 @@ def run_pipeline_on_recording(rec, cfg: Config, on_result=None):
         for j in range(k, upto):
             pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
         k = max(k, upto)
-        new = pipeline.add_scan(scan)
+        new = pipeline.poll() + pipeline.add_scan(scan)
         if on_result is not None:
             for r in new:
                 on_result(r)
         results.extend(new)
     for j in range(k, len(imu)):
         pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
+        results.extend(pipeline.poll())
     results.extend(pipeline.flush())
     return pipeline, results, time.perf_counter() - t0
 

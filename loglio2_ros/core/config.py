@@ -175,6 +175,9 @@ class Odometry:
     degeneracy_threshold: float = field(default=0.01, metadata=_meta(
         "a scan is degenerate when the weakest position direction of the information matrix is below this fraction "
         "of the strongest", _range(0.0, 1.0)))
+    degeneracy_suppress: float = field(default=0.01, metadata=_meta(
+        "directions of the (lever-arm normalised) information below this fraction of the strongest are left to the "
+        "IMU prediction (degeneracy-aware update); 0 gives the plain iEKF", _range(0.0, 1.0)))
 
 
 @dataclass

@@ -79,6 +79,7 @@ class Pipeline:
         self._warned: set = set()
         self.scans_received = 0
         self.scans_processed = 0
+        self._ready: List[ScanResult] = []  # finished while resetting; handed out by the next call
         self._reset_state()
 
     # ------------------------------------------------------------------ buffering / synchronisation
@@ -98,11 +99,31 @@ class Pipeline:
         self._acc_scale = 1.0
         self._scans_since_init = 0
 
-    def reset(self, reason: str) -> None:
-        """Clear filter, map and buffers (e.g. the bag looped); counted and logged once per event."""
+    def reset(self, reason: str, finish_pending: bool = True) -> None:
+        """Clear filter, map and buffers (e.g. the bag looped); counted and logged once per event.
+
+        Scans still waiting are first finished with the IMU of their own epoch (their results come with the
+        next `poll`/`add_scan`/`flush`), unless the state is not to be trusted (divergence): then they are
+        dropped and counted in scans_dropped_reset.
+        """
         log.warning("resetting odometry: %s", reason)
         self.counters["resets"] += 1
+        if finish_pending and self.state is not None:
+            self._ready.extend(self._drain(final=True))
+        else:
+            self.counters["scans_dropped_reset"] += len(self._scans)
         self._reset_state()
+
+    def _take_ready(self) -> List[ScanResult]:
+        out, self._ready = self._ready, []
+        return out
+
+    def poll(self) -> List[ScanResult]:
+        """Results of buffered scans whose IMU coverage is now complete (call after feeding IMU samples)."""
+        out = self._take_ready()
+        if self._scans and self._last_imu_t >= self._scans[0].stamp:
+            out += self._drain(final=False)
+        return out
 
     def _warn_once(self, key: str, msg: str, *args) -> None:
         if key not in self._warned:
@@ -161,11 +182,11 @@ class Pipeline:
             return []
         self._last_scan_stamp = stamp
         self._scans.append(scan)
-        return self._drain(final=False)
+        return self._take_ready() + self._drain(final=False)
 
     def flush(self) -> List[ScanResult]:
         """End of data: process what is left with the IMU that exists."""
-        return self._drain(final=True)
+        return self._take_ready() + self._drain(final=True)
 
     def _drain(self, final: bool) -> List[ScanResult]:
         out = []
@@ -236,12 +257,11 @@ class Pipeline:
         scan_start = float(scan.stamp) + float(ps.counters.get("stamp_shift", 0.0))
         scan_end = scan_start + float(ps.scan_duration)
         timings["preprocess"] = (time.perf_counter() - t0) * 1e3
-        imu = self._take_imu(scan_end)
-
-        if len(ps.points) < 5:
+        if len(ps.points) < 5:  # before taking IMU: a skipped scan leaves the samples to the next one
             self.counters["scans_skipped_empty"] += 1
             self._warn_once("empty", "scan with fewer than 5 valid points skipped (counted in scans_skipped_empty)")
             return None
+        imu = self._take_imu(scan_end)
 
         # --- IMU initialisation (static), first map from the first initialised scan
         if self.state is None:
@@ -291,7 +311,7 @@ class Pipeline:
         measure = self._make_measurement(pts_ds, nrm_ds, cov_rb)
         state, P, info = self._ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
-            degenerate_ratio=cfg.odometry.degeneracy_threshold)
+            degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress)
         timings["ieskf"] = (time.perf_counter() - t3) * 1e3
         n_eff = int(info.get("effective", 0))
         status = "ok"
@@ -306,7 +326,7 @@ class Pipeline:
         # --- divergence guard
         if not self._ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
             self.counters["divergence_resets"] += 1
-            self.reset("state diverged (velocity or bias beyond physical bounds)")
+            self.reset("state diverged (velocity or bias beyond physical bounds)", finish_pending=False)
             return None
         self.state, self.P, self._t_last = state, P, scan_end
         self._scans_since_init += 1

@@ -255,6 +255,8 @@ class OdomNode(Node):
                     self._count("imu_errors")
                     self.get_logger().warning(f"IMU sample failed ({type(e).__name__}: {e})",
                                               throttle_duration_sec=ERROR_LOG_PERIOD_S)
+            if imu:  # a waiting scan is processed as soon as the IMU covers its end
+                results += self._guarded(self.pipeline.poll)
             if scan is not None:
                 results += self._guarded(self.pipeline.add_scan, scan)
             if flush:
