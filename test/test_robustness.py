@@ -620,3 +620,85 @@ def test_truncated_bag_processes_readable_part_and_counts_skipped(rec, clean_bag
     assert_finite(results)
     dt, dp = _max_pose_diff(results, clean_bag[2][:len(results)])  # the readable part is the same run
     assert dt < 1e-9 and dp < 1e-9
+
+
+# ------------------------------------------------------------------------------------------------ estimation faults
+def test_degenerate_stretch_flagged_covariance_grows_and_recovers(rec, events, baseline):
+    """1 s of scans that see only the ground near the car (no walls: x, y and yaw unobservable): no NaN, the
+    scans are flagged degenerate and counted in the summary, the horizontal position covariance grows against
+    the clean run, and once the walls return the flag clears, the covariance shrinks back and the run tracks."""
+    t0, t1 = 2.0, 3.0
+    deg = []
+    for e in events:
+        if e[0] == "scan" and t0 <= e[1].stamp < t1:
+            s = e[1]
+            r = np.linalg.norm(s.points, axis=1)
+            keep = (s.points[:, 2] < -1.3) & (r < 12.0)  # the road surface only
+            deg.append(("scan", _copy_scan(s, points=s.points[keep], intensity=s.intensity[keep],
+                                           ring=s.ring[keep], time=s.time[keep])))
+        else:
+            deg.append(e)
+    pipe, results = run_events(rec, deg)
+    assert_finite(results)
+    assert len(results) == len(baseline[1])
+    base = {round(r.stamp, 6): r for r in baseline[1]}
+    inside = [r for r in results if t0 + 0.1 < r.stamp < t1]
+    late = [r for r in results if t1 + 0.3 < r.stamp < t1 + 1.0]
+    assert sum(r.degenerate for r in inside) >= 0.8 * len(inside)
+    assert not any(r.degenerate for r in late)
+    summary = pipe.summary()
+    assert summary["counters"]["degenerate_scans"] >= sum(r.degenerate for r in results) > 0
+    assert summary["degenerate_scans"] == summary["counters"]["degenerate_scans"]
+
+    def ratio(r):
+        return np.trace(r.cov6[:2, :2]) / np.trace(base[round(r.stamp, 6)].cov6[:2, :2])
+
+    grow = ratio(inside[-1])
+    back = ratio(late[-1])
+    print(f"horizontal position covariance vs clean: end of the stretch x{grow:.1f}, 1 s after x{back:.2f}")
+    assert grow > 3.0 and back < 1.5
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.3
+
+
+def _acc_fault(events, t0, t1, acc):
+    return [("imu", e[1], e[2], e[3] + np.asarray(acc)) if e[0] == "imu" and t0 <= e[1] < t1 else e
+            for e in events]
+
+
+@pytest.fixture(scope="module")
+def diverged(rec, events):
+    """A corrupted IMU: +90 m/s^2 along x (below the saturation limit) from 2.5 s to 3.5 s, in a street whose
+    along-track direction the LiDAR barely constrains."""
+    handler = _ListHandler()
+    lg = logging.getLogger("loglio2_ros")
+    lg.addHandler(handler)
+    try:
+        pipe, results = run_events(rec, _acc_fault(events, 2.5, 3.5, [90.0, 0.0, 0.0]))
+    finally:
+        lg.removeHandler(handler)
+    return pipe, results, handler.records
+
+
+def test_divergence_guard_resets_with_a_log_line(rec, diverged):
+    pipe, results, records = diverged
+    cfg = _cfg(rec)
+    assert_finite(results)
+    assert pipe.counters["divergence_resets"] >= 1
+    assert [r for r in records if "diverged" in r.getMessage() and r.levelno >= logging.WARNING]
+    assert all(np.linalg.norm(r.v) <= cfg.odometry.max_velocity for r in results)  # nothing absurd published
+    assert any(r.stamp > 3.5 for r in results)  # and it keeps publishing
+
+
+def test_after_a_divergence_reset_the_odometry_tracks_again(rec, diverged):
+    """Once the IMU is sane again (from 3.5 s), the re-initialised odometry follows the motion: it must not
+    re-initialise from the corrupted batch (gravity direction and accelerometer scale from a 9 g mean)."""
+    _, results, _ = diverged
+    after = [r for r in results if r.stamp > 3.7]
+    assert len(after) >= 6
+    m = ate_of(after, rec.gt)
+    gt_t, gt_p = rec.gt[0], rec.gt[1]
+    d_gt = np.linalg.norm(gt_p[np.searchsorted(gt_t, after[-1].stamp)] - gt_p[np.searchsorted(gt_t, after[0].stamp)])
+    d_est = np.linalg.norm(after[-1].p - after[0].p)
+    print(f"after the reset: ATE {m['ate_rmse_m']:.3f} m, travelled {d_est:.2f} m (truth {d_gt:.2f} m)")
+    assert m["ate_rmse_m"] < 0.5
+    assert abs(d_est - d_gt) < 0.3 * d_gt
