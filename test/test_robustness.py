@@ -702,3 +702,129 @@ def test_after_a_divergence_reset_the_odometry_tracks_again(rec, diverged):
     print(f"after the reset: ATE {m['ate_rmse_m']:.3f} m, travelled {d_est:.2f} m (truth {d_gt:.2f} m)")
     assert m["ate_rmse_m"] < 0.5
     assert abs(d_est - d_gt) < 0.3 * d_gt
+
+
+# ------------------------------------------------------------------------------------------------ long runs
+@pytest.mark.xfail(strict=True, reason="F6 in /tmp/robustness_findings.md: points beyond det_range are inserted "
+                                       "and only pruned later")
+def test_map_pruned_to_det_range_while_moving(rec, events, baseline):
+    """With a small `mapping.det_range` the map holds only what is near the robot: every plane lies within
+    det_range (+ the lazy prune step and a voxel diagonal) of the current position, far voxels were pruned, and
+    the map is a fraction of the unpruned one."""
+    det = 12.0
+    cfg = _cfg(rec, **{"mapping.det_range": det})
+    pipe = Pipeline(cfg)
+    roots, worst = [], 0.0
+    vm = None
+    for r in feed(pipe, events):
+        vm = pipe.voxel_map
+        centers = vm.export_planes(changed_only=False)["center"]
+        if len(centers):
+            worst = max(worst, float(np.linalg.norm(centers - r.p, axis=1).max()) - det)
+        roots.append(vm.stats()["roots"])
+    bound = vm.prune_step + cfg.mapping.voxel_size * math.sqrt(3) + np.linalg.norm(cfg.extrinsic[1])
+    st = vm.stats()
+    print(f"planes beyond det_range by at most {worst:.2f} m (bound {bound:.2f}); roots {st['roots']} vs unpruned "
+          f"{baseline[0].voxel_map.stats()['roots']}, pruned {st['pruned_roots']}")
+    assert worst <= bound
+    assert st["pruned_roots"] > 0
+    assert st["roots"] < 0.5 * baseline[0].voxel_map.stats()["roots"]
+    assert max(roots[len(roots) // 2:]) < 1.5 * max(roots[: len(roots) // 2])  # no growth with distance
+
+
+# ------------------------------------------------------------------------------------------------ config
+def _violations():
+    """(key, value, allowed-text) for every parameter that has a range/choice check: a value it must refuse."""
+    from loglio2_ros.core import config as C
+
+    out = []
+    for g, cls in C.GROUPS.items():
+        for f in dataclasses.fields(cls):
+            check = f.metadata.get("check")
+            if check is None:
+                continue
+            default = getattr(cls(), f.name)
+            if isinstance(default, list):
+                cands = [[], [0] * len(default), [1.0] * (len(default) + 1), [2.0] * len(default)]
+            elif isinstance(default, str):
+                cands = ["bogus"]
+            elif isinstance(default, int):
+                cands = [-1, 0, 10**9]
+            else:
+                cands = [-1.0, 0.0, 1e9]
+            for v in cands:
+                try:
+                    msg = check(v)
+                except Exception:  # noqa: BLE001 - the check itself cannot take this candidate
+                    continue
+                if msg:
+                    out.append((f"{g}.{f.name}", v, msg))
+                    break
+    return out
+
+
+VIOLATIONS = _violations()
+
+
+def _replay(argv, capsys):
+    from loglio2_ros.cli import main
+
+    rc = main(argv)
+    err = capsys.readouterr().err
+    return rc, [line for line in err.splitlines() if line.startswith("loglio2 ")], err
+
+
+def test_every_checked_parameter_has_a_violation_case():
+    assert len(VIOLATIONS) >= 30
+
+
+@pytest.mark.parametrize("key,value,allowed", VIOLATIONS, ids=[v[0] for v in VIOLATIONS])
+def test_invalid_parameter_refused_via_set(key, value, allowed, clean_bag, capsys):
+    import yaml
+
+    rc, lines, err = _replay(["replay", clean_bag[0], "--offline", "--no-progress",
+                              "--set", f"{key}={yaml.safe_dump(value, default_flow_style=True).strip()}"], capsys)
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err
+    assert key in lines[0] and (allowed in lines[0] or "allowed:" in lines[0]), lines[0]
+
+
+@pytest.mark.parametrize("key,value,expect", [
+    ("mapping.voxel_size", -0.5, "> 0"),
+    ("mapping.max_layer", 9, "[0, 6]"),
+    ("preprocess.lidar_type", "solid_state", "velodyne"),
+    ("preprocess.lidar_type", 7, "livox"),
+    ("mapping.extrinsic_T", [0.1, 0.2], "3 values"),
+    ("mapping.extrinsic_R", [1.0, 0.0, 0.0, 1.0], "9 values"),
+    ("mapping.extrinsic_R", [2.0, 0, 0, 0, 1, 0, 0, 0, 1], "rotation"),
+    ("mapping.voxel_size", "big", "number"),
+    ("odometry.undistort", "maybe", "boolean"),
+    ("mapping.voxel_sise", 1.0, "mapping.voxel_size"),  # unknown key: suggests the close one
+])
+def test_invalid_params_file_refused(key, value, expect, clean_bag, tmp_path, capsys):
+    import yaml
+
+    group, name = key.split(".")
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump({"/**": {"ros__parameters": {group: {name: value}}}}))
+    rc, lines, err = _replay(["replay", clean_bag[0], "--offline", "--no-progress", "--params", str(p)], capsys)
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err
+    assert key in lines[0] and expect in lines[0], lines[0]
+
+
+_F7 = pytest.mark.xfail(strict=True, raises=ValueError,
+                        reason="F7 in /tmp/robustness_findings.md: refused only by VoxelMap (traceback), not the config")
+
+
+@pytest.mark.parametrize("sets", [
+    pytest.param(["mapping.layer_point_size=[1, 1, 1, 1]"], marks=_F7),  # the voxel map needs >= 3 points per plane
+    pytest.param(["mapping.layer_point_size=[50, 50, 50, 50]", "mapping.max_points_size=20"], marks=_F7),
+    ["preprocess.blind=5.0", "preprocess.max_range=4.0"],
+])
+def test_inconsistent_parameters_refused_at_start(sets, clean_bag, capsys):
+    """Combinations the components would reject later are refused at start, as one line naming the key."""
+    argv = ["replay", clean_bag[0], "--offline", "--no-progress"]
+    for s in sets:
+        argv += ["--set", s]
+    rc, lines, err = _replay(argv, capsys)
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err
+    assert any(s.split("=")[0] in lines[0] for s in sets), lines[0]
