@@ -828,3 +828,43 @@ def test_inconsistent_parameters_refused_at_start(sets, clean_bag, capsys):
     rc, lines, err = _replay(argv, capsys)
     assert rc == 2 and len(lines) == 1 and "Traceback" not in err
     assert any(s.split("=")[0] in lines[0] for s in sets), lines[0]
+
+
+# ------------------------------------------------------------------------------------------------ longrun bench
+def test_longrun_buckets_against_brute_force():
+    """`bench longrun` statistics: per-bucket mean/p95/last against a direct loop over the samples."""
+    from loglio2_ros.bench.longrun import bucketize, ratios
+
+    rng = np.random.default_rng(4)
+    t = np.sort(rng.uniform(0, 250, 700))
+    ms = rng.gamma(3.0, 10.0, t.size)
+    rss = 100 + np.cumsum(rng.uniform(0, 0.1, t.size))
+    roots = rng.integers(0, 1000, t.size)
+    b = bucketize(t, ms, rss, 60.0, extra={"roots": roots})
+    assert [x["start_s"] for x in b] == [0.0, 60.0, 120.0, 180.0, 240.0]
+    for x in b:
+        sel = [i for i in range(t.size) if x["start_s"] <= t[i] < x["start_s"] + 60.0]
+        assert x["n"] == len(sel)
+        assert math.isclose(x["scan_ms_mean"], sum(ms[i] for i in sel) / len(sel), rel_tol=1e-12)
+        srt = sorted(ms[i] for i in sel)
+        pos = 0.95 * (len(srt) - 1)  # linear interpolation between order statistics
+        lo = int(math.floor(pos))
+        p95 = srt[lo] + (srt[min(lo + 1, len(srt) - 1)] - srt[lo]) * (pos - lo)
+        assert math.isclose(x["scan_ms_p95"], p95, rel_tol=1e-12)
+        assert x["rss_mb"] == rss[sel[-1]] and x["roots"] == roots[sel[-1]]
+    r = ratios(b, "scan_ms_mean")
+    assert math.isclose(r["last_over_first"], b[-1]["scan_ms_mean"] / b[0]["scan_ms_mean"])
+    assert math.isclose(r["last_over_second"], b[-1]["scan_ms_mean"] / b[1]["scan_ms_mean"])
+    assert ratios(b[:1], "rss_mb") == {"last_over_first": None, "last_over_second": None}
+
+
+def test_longrun_short_run_end_to_end():
+    """A 3 s lazily simulated run at 600 columns: every scan processed, buckets cover all results, the
+    estimate tracks the campus loop."""
+    from loglio2_ros.bench.longrun import run_longrun
+
+    res = run_longrun(duration=3.0, n_cols=N_COLS, bucket_s=1.0, progress=False)
+    assert res["scans_processed"] >= res["scans"] - 1
+    assert sum(b["n"] for b in res["buckets"]) == res["scans_processed"]
+    assert all(b["rss_mb"] > 10 and b["scan_ms_mean"] > 0 for b in res["buckets"])
+    assert res["ate"]["ate_rmse_m"] < 0.1
