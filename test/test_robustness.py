@@ -868,3 +868,18 @@ def test_longrun_short_run_end_to_end():
     assert sum(b["n"] for b in res["buckets"]) == res["scans_processed"]
     assert all(b["rss_mb"] > 10 and b["scan_ms_mean"] > 0 for b in res["buckets"])
     assert res["ate"]["ate_rmse_m"] < 0.1
+
+
+def test_nothing_outlives_a_run(rec, events):
+    """After a run, dropping the pipeline frees it and its map (no module-level registry or cache holds them),
+    so repeated runs in one process do not accumulate state."""
+    import gc
+    import weakref
+
+    pipe = Pipeline(_cfg(rec))
+    results = feed(pipe, events[: len(events) // 3])
+    assert results
+    refs = [weakref.ref(pipe), weakref.ref(pipe.voxel_map)]
+    del pipe, results
+    gc.collect()
+    assert all(r() is None for r in refs)
