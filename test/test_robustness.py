@@ -660,6 +660,21 @@ def test_degenerate_stretch_flagged_covariance_grows_and_recovers(rec, events, b
     assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.3
 
 
+def test_tunnel_no_nan_degeneracy_in_summary_bounded_error():
+    """The near-degenerate tunnel (issue 5 target): no NaN, most scans flagged and counted in the summary, the
+    aligned error stays within 2 m."""
+    tun = generate("tunnel", seed=2, duration=4.5, lidar="hdl32", n_cols=N_COLS, t_rest=1.0)
+    pipe, results = run_events(tun, arrival_events(tun))
+    assert_finite(results)
+    assert len(results) >= len(tun.scans) - 1
+    s = pipe.summary()
+    assert s["degenerate_scans"] >= 0.5 * len(results)
+    m = ate_of(results, tun.gt)
+    print(f"tunnel: {s['degenerate_scans']}/{len(results)} degenerate, ATE {m['ate_rmse_m']:.3f} m, "
+          f"max {m['ate_max_m']:.3f} m")
+    assert m["ate_max_m"] < 2.0
+
+
 def _acc_fault(events, t0, t1, acc):
     return [("imu", e[1], e[2], e[3] + np.asarray(acc)) if e[0] == "imu" and t0 <= e[1] < t1 else e
             for e in events]
