@@ -166,4 +166,19 @@ def test_accuracy_targets_and_ordering_logic():
     assert order["mean_ate_rmse_m"]["pvlio"] == pytest.approx(0.30)
     assert order["loglio2_le_pvlio"] is True and order["log2i_le_pvlio"] is False
     assert order["per_recording_wins_vs_pvlio"] == {"loglio2": "1/2", "log2i": "1/2"}
+    assert order["recordings_not_diverged"] == ["street/hdl32"]          # log2i went 2.5 m off in the tunnel
+    assert order["mean_ate_rmse_m_not_diverged"]["log2i"] == pytest.approx(0.12)
+    assert order["log2i_le_pvlio_not_diverged"] is True
     assert "street/hdl32" in A.format_table(table, {k: A.check_targets(k, v) for k, v in table.items()}, order)
+
+
+def test_missing_peer_row_and_units():
+    row = P.score(P.SystemRun(name="GenZ-LIO", skipped_reason="genz-lio is not installed (pip install genz-lio)"),
+                  _helix_gt())
+    assert row["ate_rmse_m"] is None and row["poses"] == 0
+    text = P.format_table({"street/hdl32/30s": [row]})
+    assert "genz-lio is not installed" in text
+    rec = types.SimpleNamespace(imu=types.SimpleNamespace(acc=np.array([[0.0, 0.0, 1.0]])), meta={"imu_in_g": True})
+    np.testing.assert_allclose(P._acc_mps2(rec), [[0.0, 0.0, 9.80665]])
+    rec.meta = {"imu_in_g": False}
+    np.testing.assert_allclose(P._acc_mps2(rec), [[0.0, 0.0, 1.0]])

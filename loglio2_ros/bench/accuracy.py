@@ -71,7 +71,7 @@ def check_targets(key: str, rows: Dict[str, dict]) -> Dict[str, dict]:
             ok = (r["ate_max_m"] is not None and r["ate_max_m"] <= TUNNEL_MAX_M and r.get("nan_poses", 0) == 0
                   and r["poses"] > 0)
             deg = (r.get("extra") or {}).get("degenerate_scans")
-            res[mode] = {"target": f"no NaN, ATE max <= {TUNNEL_MAX_M} m, degeneracy reported", "ok": bool(ok),
+            res[mode] = {"target": f"no NaN, ATE max <= {TUNNEL_MAX_M:g} m", "ok": bool(ok),
                          "degenerate_scans": deg}
         elif key in TARGETS_M:
             bound = TARGETS_M[key]
@@ -94,6 +94,16 @@ def check_ordering(table: Dict[str, Dict[str, dict]], modes: Sequence[str] = MOD
         wins = {m: sum(table[k][m]["ate_rmse_m"] <= table[k]["pvlio"]["ate_rmse_m"] for k in keys)
                 for m in modes if m != "pvlio"}
         out["per_recording_wins_vs_pvlio"] = {m: f"{w}/{len(keys)}" for m, w in wins.items()}
+    # a diverged recording (ATE max > 2 m in any mode) swamps the mean: the ordering without them as well
+    calm = [k for k in keys if all((table[k][m].get("ate_max_m") or 0.0) <= TUNNEL_MAX_M for m in modes)]
+    out["recordings_not_diverged"] = calm
+    out["mean_ate_rmse_m_not_diverged"] = {
+        m: (float(np.mean([table[k][m]["ate_rmse_m"] for k in calm])) if calm else None) for m in modes}
+    cm = out["mean_ate_rmse_m_not_diverged"]
+    if cm.get("pvlio") is not None:
+        for m in ("loglio2", "log2i"):
+            if cm.get(m) is not None:
+                out[f"{m}_le_pvlio_not_diverged"] = bool(cm[m] <= cm["pvlio"])
     return out
 
 
@@ -120,8 +130,12 @@ def format_table(table: Dict[str, Dict[str, dict]], checks: Dict[str, Dict[str, 
     means = ordering.get("mean_ate_rmse_m", {})
     lines.append("-" * len(head))
     lines.append(f"{'mean':<16}" + "".join(f" {_f(means.get(m)):>12} {'':>6}" for m in modes))
+    calm = ordering.get("mean_ate_rmse_m_not_diverged") or {}
+    n_calm = len(ordering.get("recordings_not_diverged") or [])
+    lines.append(f"{'mean, no div.':<16}" + "".join(f" {_f(calm.get(m), '.4f'):>12} {'':>6}" for m in modes)
+                 + f"  ({n_calm} recordings where no mode diverged)")
     lines.append("paper ordering (loglio2, log2i <= pvlio on average): "
-                 + ", ".join(f"{k}={v}" for k, v in ordering.items() if k.endswith("_le_pvlio"))
+                 + ", ".join(f"{k}={v}" for k, v in ordering.items() if "_le_pvlio" in k)
                  + f"; per-recording wins vs pvlio {ordering.get('per_recording_wins_vs_pvlio')}")
     return "\n".join(lines)
 

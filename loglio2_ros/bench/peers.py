@@ -125,6 +125,14 @@ def _finite_points(scan):
     return pts, times, ring, inten, int((~ok).sum())
 
 
+def _acc_mps2(rec) -> np.ndarray:
+    """Accelerometer samples in m/s^2 (the sim can report them in g, like a Livox IMU)."""
+    acc = np.asarray(rec.imu.acc, float)
+    if bool((getattr(rec, "meta", None) or {}).get("imu_in_g", False)):
+        acc = acc * 9.80665
+    return acc
+
+
 def _T(R, t) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -267,9 +275,7 @@ def run_rko_lio(rec) -> SystemRun:
     T_imu2base = np.eye(4)
     T_lidar2base = _T_IL(rec)
     imu = rec.imu
-    acc = np.asarray(imu.acc, float)
-    if bool(getattr(rec, "meta", {}).get("imu_in_g", False)):
-        acc = acc * 9.80665   # RKO-LIO expects m/s^2
+    acc = _acc_mps2(rec)
     epoch_ns = EPOCH_S * 1_000_000_000
     imu_ns = epoch_ns + np.round(np.asarray(imu.t, float) * 1e9).astype(np.int64)
     stamps, poses = [], []
@@ -346,7 +352,7 @@ def run_genz_lio(rec) -> SystemRun:
     odom = genz_lio.GenZLIO(config)
     buffer = _ScanBuffer(config.preprocess)
     imu = rec.imu
-    acc = np.asarray(imu.acc, float)
+    acc = _acc_mps2(rec)
     t_imu = np.asarray(imu.t, float) + EPOCH_S
     stamps, poses = [], []
     run.scans_in = len(rec.scans)
@@ -422,6 +428,7 @@ def score(run: SystemRun, gt) -> dict:
            "errors": run.errors, "nonfinite": run.nonfinite,
            "ms_per_scan": _mean_p95(run.scan_ms),
            "wall_ms_per_scan": (1e3 * run.wall_s / run.scans_in) if run.scans_in else None,
+           "failures": int(run.errors + run.nonfinite),   # exceptions and non-finite poses
            "ate_rmse_m": None, "ate_max_m": None, "end_err_m": None, "coverage": None, "diverged": None,
            "config": run.config, "inputs": run.inputs, **({"extra": run.extra} if run.extra else {})}
     if run.skipped_reason:
@@ -441,8 +448,6 @@ def score(run: SystemRun, gt) -> dict:
     out.update({"ate_rmse_m": m["ate_rmse_m"], "ate_max_m": m["ate_max_m"], "end_err_m": end_err,
                 "rel_drift_pct": m["rel_drift_pct"], "coverage": m["coverage"], "path_length_m": m["path_length_m"],
                 "diverged": bool(m["ate_max_m"] > DIVERGED_M)})
-    # failures: exceptions, non-finite poses and scans lost after the system had started
-    out["failures"] = int(run.errors + run.nonfinite)
     return out
 
 
