@@ -48,6 +48,14 @@ def config_from_args(args) -> Config:
     return Config.from_flat(overrides, source="command line")
 
 
+# always in the summary, zero or not, so "0 dropped" reads differently from "not tracked"
+STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_det_range", "scans_skipped_empty",
+                     "scans_skipped_init", "scans_skipped_future_stamp", "scans_skipped_bad_stamp", "scans_imu_late",
+                     "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
+                     "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
+                     "no_effective_points", "bag_messages_skipped")
+
+
 def _stats(values: List[float]) -> Dict[str, Optional[float]]:
     if not values:
         return {"mean": None, "p95": None}
@@ -70,7 +78,8 @@ def build_summary(pipeline: Pipeline, results: List[ScanResult], wall_s: float, 
         "wall_s": float(wall_s),
         "realtime_factor": float(duration_s / wall_s) if wall_s > 0 else None,
         "timing_ms": timing,
-        "counters": {k: int(v) for k, v in sorted(pipeline.counters.items())},
+        "counters": {k: int(v) for k, v in sorted({**dict.fromkeys(STANDARD_COUNTERS, 0),
+                                                   **pipeline.counters}.items())},
         "map": pipeline.voxel_map.stats(),
         "mode": pipeline.mode,
         "degenerate_scans": int(pipeline.counters.get("degenerate_scans", 0)),

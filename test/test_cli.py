@@ -67,8 +67,7 @@ def test_file_that_is_not_a_bag(tmp_path, capsys):
     assert rc != 0 and "not a bag" in error_line(err)
 
 
-@pytest.mark.parametrize("how", ["garbage_mcap", pytest.param("garbage_with_metadata", marks=pytest.mark.xfail(
-    strict=True, raises=OSError, reason="F8 in /tmp/robustness_findings.md: OSError from seek past the end"))])
+@pytest.mark.parametrize("how", ["garbage_mcap", "garbage_with_metadata"])
 def test_corrupt_bag(sim_recording, tmp_path, capsys, how):
     src = Path(sim_recording["bag"])
     if how == "garbage_mcap":
@@ -123,7 +122,6 @@ def test_topic_type_mismatch(params, tmp_path, capsys):
     assert rc != 0 and "/velodyne_points" in line and "sensor_msgs/msg/Imu" in line and "PointCloud2" in line
 
 
-@pytest.mark.xfail(strict=True, reason="F9 in /tmp/robustness_findings.md: same topic twice defeats the type check")
 def test_lidar_topic_same_as_imu_topic(sim_recording, params, capsys):
     """`--lidar-topic /imu/data` (the IMU topic): a type mismatch for the LiDAR stream, refused up front --
     not one warning per IMU message decoded as a cloud."""
@@ -230,7 +228,6 @@ def test_replay_summary_json_fields(replayed):
     assert isinstance(s["ate_rmse_m"], float) and 0 < s["ate_rmse_m"] < 0.1
 
 
-@pytest.mark.xfail(strict=True, reason="F10 in /tmp/robustness_findings.md: zero counters are left out")
 def test_replay_summary_always_reports_standard_counters(replayed):
     """Zero counters are reported as 0, not left out: a reader can tell "nothing dropped" from "not tracked"."""
     _, _, s = replayed

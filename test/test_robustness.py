@@ -720,8 +720,6 @@ def test_after_a_divergence_reset_the_odometry_tracks_again(rec, diverged):
 
 
 # ------------------------------------------------------------------------------------------------ long runs
-@pytest.mark.xfail(strict=True, reason="F6 in /tmp/robustness_findings.md: points beyond det_range are inserted "
-                                       "and only pruned later")
 def test_map_pruned_to_det_range_while_moving(rec, events, baseline):
     """With a small `mapping.det_range` the map holds only what is near the robot: every plane lies within
     det_range (+ the lazy prune step and a voxel diagonal) of the current position, far voxels were pruned, and
@@ -731,12 +729,16 @@ def test_map_pruned_to_det_range_while_moving(rec, events, baseline):
     pipe = Pipeline(cfg)
     roots, worst = [], 0.0
     vm = None
-    for r in feed(pipe, events):
-        vm = pipe.voxel_map
-        centers = vm.export_planes(changed_only=False)["center"]
-        if len(centers):
-            worst = max(worst, float(np.linalg.norm(centers - r.p, axis=1).max()) - det)
-        roots.append(vm.stats()["roots"])
+    for e in events:  # the map after each scan against the pose of that scan
+        if e[0] == "imu":
+            pipe.add_imu(e[1], e[2], e[3])
+            continue
+        for r in pipe.poll() + pipe.add_scan(e[1]):
+            vm = pipe.voxel_map
+            centers = vm.export_planes(changed_only=False)["center"]
+            if len(centers):
+                worst = max(worst, float(np.linalg.norm(centers - r.p, axis=1).max()) - det)
+            roots.append(vm.stats()["roots"])
     bound = vm.prune_step + cfg.mapping.voxel_size * math.sqrt(3) + np.linalg.norm(cfg.extrinsic[1])
     st = vm.stats()
     print(f"planes beyond det_range by at most {worst:.2f} m (bound {bound:.2f}); roots {st['roots']} vs unpruned "
@@ -826,13 +828,9 @@ def test_invalid_params_file_refused(key, value, expect, clean_bag, tmp_path, ca
     assert key in lines[0] and expect in lines[0], lines[0]
 
 
-_F7 = pytest.mark.xfail(strict=True, raises=ValueError,
-                        reason="F7 in /tmp/robustness_findings.md: refused only by VoxelMap (traceback), not the config")
-
-
 @pytest.mark.parametrize("sets", [
-    pytest.param(["mapping.layer_point_size=[1, 1, 1, 1]"], marks=_F7),  # the voxel map needs >= 3 points per plane
-    pytest.param(["mapping.layer_point_size=[50, 50, 50, 50]", "mapping.max_points_size=20"], marks=_F7),
+    ["mapping.layer_point_size=[1, 1, 1, 1]"],  # the voxel map needs >= 3 points per plane
+    ["mapping.layer_point_size=[50, 50, 50, 50]", "mapping.max_points_size=20"],
     ["preprocess.blind=5.0", "preprocess.max_range=4.0"],
 ])
 def test_inconsistent_parameters_refused_at_start(sets, clean_bag, capsys):

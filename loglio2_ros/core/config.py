@@ -69,7 +69,7 @@ def _rotation(v):
 def _layer_sizes(v):
     if not v:
         return "must have at least one value"
-    return None if all(int(x) >= 1 for x in v) else "all values must be >= 1"
+    return None if all(int(x) >= 3 for x in v) else "all values must be >= 3 (a plane needs 3 points)"
 
 
 @dataclass
@@ -178,6 +178,9 @@ class Odometry:
     degeneracy_suppress: float = field(default=0.01, metadata=_meta(
         "directions of the (lever-arm normalised) information below this fraction of the strongest are left to the "
         "IMU prediction (degeneracy-aware update); 0 gives the plain iEKF", _range(0.0, 1.0)))
+    degeneracy_align: float = field(default=1.0, metadata=_meta(
+        "along those weak directions only points whose Jacobian points into them (|H_j w| >= this x |H_j|, lever-arm "
+        "normalised; e.g. a cabinet's end face in a tunnel) keep their information; 1 keeps none", _range(0.0, 1.0)))
 
 
 @dataclass
@@ -293,6 +296,9 @@ class Config:
                         errors.append(f"{g}.{f.name} = {getattr(grp, f.name)!r} {msg}")
         if self.preprocess.max_range <= self.preprocess.blind:
             errors.append("preprocess.max_range must be larger than preprocess.blind")
+        if self.mapping.layer_point_size and self.mapping.max_points_size <= max(self.mapping.layer_point_size):
+            errors.append(f"mapping.max_points_size = {self.mapping.max_points_size} must exceed every "
+                          f"mapping.layer_point_size (max {max(self.mapping.layer_point_size)})")
         return errors
 
     @staticmethod

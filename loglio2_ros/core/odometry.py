@@ -311,7 +311,8 @@ class Pipeline:
         measure = self._make_measurement(pts_ds, nrm_ds, cov_rb)
         state, P, info = self._ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
-            degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress)
+            degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress,
+            suppress_align=cfg.odometry.degeneracy_align)
         timings["ieskf"] = (time.perf_counter() - t3) * 1e3
         n_eff = int(info.get("effective", 0))
         status = "ok"
@@ -406,6 +407,12 @@ class Pipeline:
         p_w = (pts_l @ self.R_LI.T + self.t_LI) @ state.R.T + state.p
         cov_w = self._world_cov(pts_l, cov_l, state, P)
         normals_w = None if normals_l is None else normals_l @ R_wl.T
+        d = p_w - state.p
+        near = np.einsum("ij,ij->i", d, d) <= self.cfg.mapping.det_range ** 2  # the map's documented extent
+        if not near.all():
+            self.counters["points_beyond_det_range"] += int(np.count_nonzero(~near))
+            p_w, cov_w = p_w[near], cov_w[near]
+            normals_w = None if normals_w is None else normals_w[near]
         sensor = state.R @ self.t_LI + state.p
         self.voxel_map.update(p_w, cov_w, normals_w, sensor_pos=sensor)
         self.voxel_map.prune(state.p)

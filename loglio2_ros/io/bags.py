@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import struct
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Optional
@@ -134,6 +135,7 @@ def _scan_mcap(path: Path, scan: _Scan) -> Iterator[tuple]:
     schemas: dict = {}
     channels: dict = {}
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
         if f.read(8) != _MCAP_MAGIC:
             raise BagError(f"{path} is not an MCAP file (bad magic)")
         while True:
@@ -145,6 +147,9 @@ def _scan_mcap(path: Path, scan: _Scan) -> Iterator[tuple]:
                 return
             op = head[0]
             (length,) = struct.unpack_from("<Q", head, 1)
+            if length > size - f.tell():  # a record cannot extend past the end of the file: damage
+                scan.truncated = True
+                return
             if op in (0x02, 0x0F):  # Footer, DataEnd: the summary section follows
                 return
             if op not in (0x03, 0x04, 0x05, 0x06):
@@ -551,6 +556,9 @@ class BagReader:
 
         Imu t is its header stamp (s). Unreadable messages are skipped and counted in `.skipped`.
         """
+        if lidar_topic == imu_topic:
+            raise BagError(f"topic {lidar_topic!r} is given as both the LiDAR and the IMU topic "
+                           f"(LiDAR needs {POINTCLOUD2}, IMU needs {IMU}); topics found: {self._describe_topics()}")
         topics = self._check_topics([lidar_topic, imu_topic], {lidar_topic: POINTCLOUD2, imu_topic: IMU})
         for topic, msgtype, t_ns, raw, ros1 in self._iter(topics):
             try:
@@ -577,7 +585,11 @@ class BagReader:
 
 def open_bag(path: Any) -> BagReader:
     """Open a ROS 2 bag directory (sqlite3 or mcap) or a ROS 1 .bag file; raises BagError."""
-    return BagReader(path)
+    try:
+        return BagReader(path)
+    except (OSError, MemoryError, ValueError, struct.error) as e:  # damage the recovery scan could not parse
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise BagError(f"cannot open bag {path}: corrupt ({type(e).__name__}: {first})") from None
 
 
 # ----------------------------------------------------------------------------------------
