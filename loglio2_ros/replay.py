@@ -165,7 +165,7 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=round(duration, 1), unit="s", desc="replay", leave=False,
+            bar = tqdm(total=round(duration, 1), unit="s", desc="replay", leave=False, mininterval=0.5,
                        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         t0 = time.perf_counter()
         start = reader.start_s
@@ -176,8 +176,7 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
             else:
                 results.extend(pipeline.add_scan(rec))
                 if bar is not None:
-                    bar.n = round(min(max(rec.stamp - start, 0.0), duration), 1)
-                    bar.refresh()
+                    bar.update(round(min(max(rec.stamp - start, 0.0), duration) - bar.n, 1))  # honours mininterval
         results.extend(pipeline.flush())
         wall = time.perf_counter() - t0
         if bar is not None:
@@ -248,7 +247,8 @@ def finish_run(args, pipeline: Pipeline, results: List[ScanResult], wall: float,
     if getattr(args, "json", None):
         Path(args.json).write_text(json.dumps(summary, indent=2))
     if getattr(args, "plot", None):
-        plot_run(args.plot, results, getattr(args, "gt", None), title=f"{Path(args.bag).name} ({pipeline.mode})")
+        title = getattr(args, "title", None) or f"{Path(args.bag).name} ({pipeline.mode})"
+        plot_run(args.plot, results, getattr(args, "gt", None), title=title)
     print_summary(summary)
     if not results:
         log.error("no scan was processed: check the topics (common.lid_topic / common.imu_topic) and the IMU stream")
@@ -294,6 +294,7 @@ def run_demo(args) -> int:
     a = _A()
     a.gt, a.bag = str(paths["groundtruth"]), str(paths["bag"])
     a.out_tum, a.json, a.plot = str(out / "estimate.tum"), str(out / "summary.json"), str(out / "trajectory.png")
+    a.title = f"simulated {args.scene}, {args.lidar}, {args.duration:.0f} s ({pipeline.mode})"
     rc = finish_run(a, pipeline, results, wall, duration)
     print(f"wrote {a.out_tum}, {a.json}, {a.plot}")
     return rc
