@@ -95,9 +95,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json")
     b.add_argument("--scenes", default="street,tunnel")
     b.add_argument("--duration", type=float, default=30.0)
+    b.add_argument("--lidar", choices=LIDARS, default="hdl32")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--peers", help="comma list of kiss-icp,rko-lio,genz-lio (default all; 'none' for ours only)")
+    b.add_argument("--modes", help="our modes, comma list (default loglio2)")
+    b = bsub.add_parser("accuracy", help="our ATE per scene / LiDAR / mode against the issue targets")
+    b.add_argument("--json")
+    b.add_argument("--duration", type=float, default=60.0)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--runs", help="comma list of scene/lidar (default: all scenes on hdl32, street on vlp16, os1-64)")
+    b.add_argument("--modes", help="comma list (default loglio2,log2i,pvlio)")
     b = bsub.add_parser("longrun", help="RSS and per-scan time in 1-minute buckets over a long run")
     b.add_argument("--json")
     b.add_argument("--duration", type=float, default=600.0)
+    b.add_argument("--scene", choices=SCENES, default="campus")
+    b.add_argument("--n-cols", dest="n_cols", type=int, help="LiDAR columns (fewer: faster)")
+    b.add_argument("--det-range", dest="det_range", type=float, help="override mapping.det_range")
+    b.add_argument("--no-progress", dest="no_progress", action="store_true")
     return parser
 
 
