@@ -198,27 +198,52 @@ def _is_degenerate(eigs, ratio):
     return bool(e[0] <= ratio * max(e[-1], 1e-300))
 
 
-def _suppress_weak_directions(A, b, ratio):
-    """Remove from (A, b) the directions whose information is below `ratio` x the largest.
-
-    The 6x6 information mixes 1/m^2 and 1/rad^2; the rotation block is first scaled by the RMS lever arm
-    L = sqrt(tr A_rr / tr A_pp) so the eigenvalues are comparable. -> (A', b', number removed).
-    """
+def _lever_scale(A):
+    """d (6,) with At = D A D comparable across [p, theta]: rotation scaled by 1/L, L = sqrt(tr A_rr / tr A_pp)."""
     tp = np.trace(A[:3, :3])
     tr = np.trace(A[3:6, 3:6])
     L = np.sqrt(tr / tp) if tp > 0 and tr > 0 else 1.0
-    d = np.r_[np.ones(3), np.full(3, 1.0 / L)]
+    return np.r_[np.ones(3), np.full(3, 1.0 / L)]
+
+
+def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0):
+    """Degeneracy-aware information: along weak directions only aligned rows keep their information.
+
+    The 6x6 information mixes 1/m^2 and 1/rad^2; it is first scaled by the RMS lever arm (`_lever_scale`) so
+    the eigenvalues are comparable. Weak directions W: eigenvalues below `ratio` x the largest. align >= 1
+    (default) removes W altogether (plain "solution remapping"). align < 1: along W only the rows whose
+    scaled Jacobian points into W, |H~_j W| >= align |H~_j|, keep their information (e.g. an end face in a
+    tunnel); the others keep theirs in every direction but W. Measured on the 30 s hdl32 tunnel (seed 0),
+    align 0.3 is worse than 1 (ATE 8.8 m vs 4.1 m): the map holds almost no plane with a normal along the
+    axis, and the few rows with |n_x| > 0.3 are as biased as the grazing ones. Kept for experiments.
+
+    -> (A', b', number of weak directions, number of rows that kept their information along W).
+    """
+    d = _lever_scale(A)
     At = A * d[:, None] * d[None, :]
     lam, V = np.linalg.eigh(At)
-    keep = lam > ratio * max(lam[-1], 1e-300)
-    Vk = V[:, keep]
-    At_k = (Vk * lam[keep]) @ Vk.T
-    bt_k = Vk @ (Vk.T @ (d * b))
-    return At_k / d[:, None] / d[None, :], bt_k / d, int(np.count_nonzero(~keep))
+    weak = lam <= ratio * max(lam[-1], 1e-300)
+    n_weak = int(np.count_nonzero(weak))
+    if n_weak == 0:
+        return A, b, 0, 0
+    W = V[:, weak]
+    if align >= 1.0 or H is None:
+        Vk = V[:, ~weak]
+        At_k = (Vk * lam[~weak]) @ Vk.T
+        bt_k = Vk @ (Vk.T @ (d * b))
+        return At_k / d[:, None] / d[None, :], bt_k / d, n_weak, 0
+    Ht = H * d[None, :]
+    S = Ht @ W  # (m, k): each row's component in the weak subspace
+    graz = np.sqrt(np.einsum("ij,ij->i", S, S)) < align * np.sqrt(np.einsum("ij,ij->i", Ht, Ht))
+    Ht[graz] -= S[graz] @ W.T  # drop only the weak-subspace part of the grazing rows
+    At_k = Ht.T @ (r_inv[:, None] * Ht)
+    bt_k = Ht.T @ (r_inv * z)
+    return At_k / d[:, None] / d[None, :], bt_k / d, n_weak, int(graz.shape[0] - np.count_nonzero(graz))
 
 
 def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, eps: float = 1e-3,
-                    min_effective: int = 5, degenerate_ratio: float = 1e-2, suppress_ratio: float = 1e-2):
+                    min_effective: int = 5, degenerate_ratio: float = 1e-2, suppress_ratio: float = 1e-2,
+                    suppress_align: float = 1.0):
     """IKFoM/FAST-LIO2 iterated update (MAP of eq. (23)); returns (state, P, info).
 
     Each iteration calls ``measure_fn(x) -> (H (m,6) over [p, theta], z (m,), r_inv (m,))`` at the current
@@ -243,7 +268,9 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     so the state follows the prediction there and P keeps its prior variance instead of trusting a weak,
     easily biased constraint (a tunnel's axis). info['n_suppressed'] counts them (last iteration). Measured on
     the simulated 30 s hdl32 tunnel (seed 1): ATE 31.3 m with 0, 3.4 m with 1e-2; street/indoor/campus
-    unchanged (nothing suppressed there). suppress_ratio=0 gives the plain IKFoM update.
+    unchanged (nothing suppressed there). suppress_ratio=0 gives the plain IKFoM update. suppress_align < 1
+    keeps, along the weak directions, the information of rows aligned with them (`_suppress_weak_directions`;
+    info['n_aligned']).
 
     Fewer than `min_effective` rows at the first iteration: nothing is changed (copies of state and P are
     returned, info['skipped'] = True, info['degenerate'] = True). If the rows fall below `min_effective`
@@ -258,7 +285,8 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     x = state.copy()
     info = {"iterations": 0, "converged": False, "effective": 0, "skipped": False, "n_invalid": 0,
             "hessian_eigs": {"full": np.zeros(6), "pos": np.zeros(3), "rot": np.zeros(3)},
-            "degenerate": True, "degenerate_rot": True, "delta_norm": 0.0, "n_suppressed": 0}
+            "degenerate": True, "degenerate_rot": True, "delta_norm": 0.0, "n_suppressed": 0,
+            "n_aligned": 0}
     last = None
     I6 = np.eye(6)
     for it in range(max_iter):
@@ -282,7 +310,8 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
         b = H.T @ (r_inv * z)
         A_raw = A
         if suppress_ratio > 0:
-            A, b, info["n_suppressed"] = _suppress_weak_directions(A, b, suppress_ratio)
+            A, b, info["n_suppressed"], info["n_aligned"] = _suppress_weak_directions(
+                A, b, suppress_ratio, H, z, r_inv, suppress_align)
         Pc = P_J[:, :6]
         S = I6 + A @ Pc[:6, :]
         WA = np.linalg.solve(S, A)  # (I + A P11)^-1 A  (symmetric)
