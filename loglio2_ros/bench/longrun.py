@@ -6,7 +6,8 @@ each sweep is ray cast just before it is fed, and nothing per scan is kept but t
 measured is the pipeline's. `mapping.det_range` keeps the configuration default unless given (the pruning
 bound itself is tested in test/test_robustness.py with a small det_range). Reported in 1-minute buckets of sensor time: per-scan time (mean, p95, from the
 pipeline's own `total` timing), resident memory (current RSS, not the peak), map roots and bytes; then the
-last bucket against the first and the second as ratios (the first bucket holds the numba warm-up, the
+last bucket against the first and the second as ratios (also for the process CPU time of each scan's calls, which a
+busy machine does not inflate) (the first bucket holds the numba warm-up, the
 second is the steady state) and the ATE of the whole run.
 """
 from __future__ import annotations
@@ -139,6 +140,7 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
     pipe = Pipeline(cfg)
     imu = rec.imu
     t_s, ms, rss, roots, mbytes = [], [], [], [], []
+    cpu_t, cpu_ms = [], []
     est_t, est_p, est_q = [], [], []
     feed_s = 0.0
     sim_s = 0.0
@@ -166,7 +168,7 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
         scan = rec.scan(k)
         sim_s += time.perf_counter() - t0
         arrival = scan.stamp + (float(scan.time.max()) if len(scan.time) else 0.0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while j < len(imu) and imu.t[j] <= arrival:
             pipe.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
             j += 1
@@ -175,6 +177,8 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
         if poll is not None:
             out = out + poll()
         feed_s += time.perf_counter() - t0
+        cpu_t.append(scan.stamp)
+        cpu_ms.append((time.process_time() - c0) * 1e3)  # CPU time of this scan's calls: robust to a busy machine
         take(out)
         if bar is not None:
             bar.update(1)
@@ -187,6 +191,10 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
     ok = np.isfinite(ms)  # the init scan has no total in some versions
     buckets = bucketize(np.asarray(t_s)[ok], np.asarray(ms)[ok], np.asarray(rss)[ok], bucket_s,
                         extra={"map_roots": np.asarray(roots)[ok], "map_mb": np.asarray(mbytes)[ok]})
+    cpu = bucketize(cpu_t, cpu_ms, np.zeros(len(cpu_ms)), bucket_s)
+    for b, c in zip(buckets, cpu):
+        if b["start_s"] == c["start_s"]:
+            b["cpu_ms_mean"], b["cpu_ms_p95"] = c["scan_ms_mean"], c["scan_ms_p95"]
     ate = None
     if est_t:
         m = evaluate(Trajectory(rec.gt_t, rec.gt_p, rec.gt_q),
@@ -199,6 +207,7 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
         "bucket_s": float(bucket_s), "scans": rec.n_scans, "scans_processed": len(est_t),
         "buckets": buckets,
         "scan_ms_ratio": ratios(buckets, "scan_ms_mean") if buckets else None,
+        "cpu_ms_ratio": ratios(buckets, "cpu_ms_mean") if buckets and all("cpu_ms_mean" in b for b in buckets) else None,
         "rss_ratio": ratios(buckets, "rss_mb") if buckets else None,
         "map_mb_ratio": ratios(buckets, "map_mb") if buckets else None,
         "pipeline_s": feed_s, "simulation_s": sim_s, "wall_s": time.perf_counter() - t_wall,
@@ -217,11 +226,12 @@ def print_report(res: dict) -> None:
     print(f"longrun: {res['scene']} ({res['lidar']} x {res['n_cols']} columns), {res['duration_s']:.0f} s, "
           f"{res['path_length_m']:.0f} m driven, det_range {res['det_range_m']:.0f} m; "
           f"{res['scans_processed']}/{res['scans']} scans processed")
-    print(f"{'minute':>6} {'scans':>6} {'ms/scan':>8} {'p95':>7} {'RSS MB':>8} {'map MB':>7} {'roots':>6}")
+    print(f"{'minute':>6} {'scans':>6} {'ms/scan':>8} {'p95':>7} {'CPU ms':>7} {'RSS MB':>8} {'map MB':>7} {'roots':>6}")
     for b in res["buckets"]:
         print(f"{b['start_s'] / 60:6.1f} {b['n']:6d} {b['scan_ms_mean']:8.1f} {b['scan_ms_p95']:7.1f} "
-              f"{b['rss_mb']:8.1f} {b['map_mb']:7.1f} {b['map_roots']:6.0f}")
-    print(f"per-scan time: {_fmt_ratio(res['scan_ms_ratio'])}")
+              f"{b.get('cpu_ms_mean', float('nan')):7.1f} {b['rss_mb']:8.1f} {b['map_mb']:7.1f} {b['map_roots']:6.0f}")
+    print(f"per-scan time: {_fmt_ratio(res['scan_ms_ratio'])} (wall, pipeline 'total')")
+    print(f"per-scan CPU:  {_fmt_ratio(res.get('cpu_ms_ratio'))}")
     print(f"RSS:           {_fmt_ratio(res['rss_ratio'])}")
     print(f"map bytes:     {_fmt_ratio(res['map_mb_ratio'])}")
     if res.get("ate"):
