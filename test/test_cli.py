@@ -217,7 +217,8 @@ def test_replay_summary_json_fields(replayed):
     rc, est, s = replayed
     assert rc == 0
     assert isinstance(s["scans"], int) and isinstance(s["scans_processed"], int)
-    assert s["scans"] == 30 and 28 <= s["scans_processed"] <= s["scans"]  # 3 s at 10 Hz
+    n_init = s["counters"].get("scans_skipped_init", 0)
+    assert s["scans"] == 30 and 28 - n_init <= s["scans_processed"] <= s["scans"] - n_init  # 3 s at 10 Hz
     assert abs(s["duration_s"] - 3.0) < 0.15 and s["wall_s"] > 0
     for stage in STAGES:
         st = s["timing_ms"][stage]
