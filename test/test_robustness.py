@@ -213,7 +213,9 @@ def test_scan_newer_than_newest_imu_waits_bounded(rec, events):
             continue
         new = pipe.add_scan(e[1])
         arrival = e[1].stamp + float(e[1].time.max())
-        lags += [arrival - r.stamp for r in new]  # sensor time from a scan's end to its result
+        # sensor time from a scan's end to its result (results of scans held for the static initialisation
+        # come out when the initial pose is known: not a wait for IMU)
+        lags += [arrival - r.stamp for r in new if r.status != "init"]
         out += new
     assert_finite(out)
     assert lags and max(lags) <= cfg.odometry.imu_wait + 2 * PERIOD + 1e-6
@@ -602,7 +604,8 @@ def test_scan_result_as_soon_as_its_imu_arrives(rec, events):
             out = pipe.add_scan(e[1])
             ends.append(e[1].stamp + float(e[1].time.max()))
         for r in out:
-            out_at[round(r.stamp, 6)] = k
+            if r.status != "init":  # held for the static initialisation, out when the initial pose is known
+                out_at[round(r.stamp, 6)] = k
     late = []
     imu_t = np.array([t for t, _ in imu_at])
     for t_end in ends:
@@ -893,7 +896,8 @@ def test_longrun_short_run_end_to_end():
 
     res = run_longrun(duration=3.0, n_cols=N_COLS, bucket_s=1.0, progress=False)
     assert res["scans_processed"] >= res["scans"] - res["counters"].get("scans_skipped_init", 0) - 1
-    assert sum(b["n"] for b in res["buckets"]) == res["scans_processed"]
+    assert sum(b["n"] for b in res["buckets"]) + res["scans_untimed"] == res["scans_processed"]
+    assert res["scans_untimed"] <= res["counters"].get("scans_init_wait", 0)  # only scans held for the init
     assert all(b["rss_mb"] > 10 and b["scan_ms_mean"] > 0 for b in res["buckets"])
     assert res["ate"]["ate_rmse_m"] < 0.1
 

@@ -188,7 +188,7 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
     take(pipe.flush())
     if bar is not None:
         bar.close()
-    ok = np.isfinite(ms)  # the init scan has no total in some versions
+    ok = np.isfinite(ms)  # scans held for the static initialisation get their pose later, without timings
     buckets = bucketize(np.asarray(t_s)[ok], np.asarray(ms)[ok], np.asarray(rss)[ok], bucket_s,
                         extra={"map_roots": np.asarray(roots)[ok], "map_mb": np.asarray(mbytes)[ok]})
     cpu = bucketize(cpu_t, cpu_ms, np.zeros(len(cpu_ms)), bucket_s)
@@ -205,6 +205,7 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
         "scene": scene, "seed": seed, "duration_s": float(duration), "lidar": rec.model.name,
         "n_cols": rec.model.n_cols, "det_range_m": float(cfg.mapping.det_range), "path_length_m": float(rec.path_length_m),
         "bucket_s": float(bucket_s), "scans": rec.n_scans, "scans_processed": len(est_t),
+        "scans_untimed": int(np.count_nonzero(~ok)),  # results without a 'total' (scans held for the init)
         "buckets": buckets,
         "scan_ms_ratio": ratios(buckets, "scan_ms_mean") if buckets else None,
         "cpu_ms_ratio": ratios(buckets, "cpu_ms_mean") if buckets and all("cpu_ms_mean" in b for b in buckets) else None,
