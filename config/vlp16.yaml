@@ -47,6 +47,7 @@
     odometry:
       mode: loglio2
       undistort: true
+      init_time: 0.0
       init_imu_samples: 20
       max_gyro: 10.0
       max_acc: 100.0
@@ -54,6 +55,8 @@
       imu_wait: 0.5
       max_velocity: 50.0
       degeneracy_threshold: 0.01
+      degeneracy_suppress: 0.003
+      degeneracy_align: 1.0
     publish:
       path_en: true
       scan_publish_en: true

@@ -50,7 +50,7 @@ def config_from_args(args) -> Config:
 
 # always in the summary, zero or not, so "0 dropped" reads differently from "not tracked"
 STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_det_range", "scans_skipped_empty",
-                     "scans_skipped_init", "scans_skipped_future_stamp", "scans_skipped_bad_stamp", "scans_imu_late",
+                     "scans_skipped_init", "scans_init_wait", "scans_skipped_future_stamp", "scans_skipped_bad_stamp", "scans_imu_late",
                      "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
                      "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
                      "no_effective_points", "bag_messages_skipped")

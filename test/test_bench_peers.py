@@ -12,6 +12,7 @@ import pytest
 from loglio2_ros.bench import accuracy as A
 from loglio2_ros.bench import peers as P
 from loglio2_ros.core import so3
+from loglio2_ros.core.config import Config as _Config
 from loglio2_ros.sim import generate
 
 
@@ -99,7 +100,8 @@ def test_our_side_of_the_harness(tiny):
     run = P.run_ours(tiny)
     row = P.score(run, tiny.gt)
     ends = np.array([P.scan_end(s) for s in tiny.scans])
-    assert row["poses"] >= len(tiny.scans) - 2 and row["failures"] == 0
+    init_window = round(_Config().odometry.init_time * 10)  # static initialisation: those scans have no pose
+    assert row["poses"] >= len(tiny.scans) - init_window - 2 and row["failures"] == 0
     assert np.abs(run.t[:, None] - ends[None, :]).min(axis=1).max() < 1e-9   # stamps are sweep ends
     assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.05
     ms = np.asarray(run.scan_ms)

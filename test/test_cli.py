@@ -96,7 +96,8 @@ def test_truncated_bag_processes_what_is_readable(sim_recording, tmp_path, capsy
     assert rc == 0 and "Traceback" not in err
     s = json.loads(js.read_text())
     assert s["counters"]["bag_messages_skipped"] > 0
-    assert 0.3 * 50 < s["scans_processed"] < 0.8 * 50  # the 5 s recording has 50 scans
+    waited = s["counters"]["scans_init_wait"]  # the static initialisation window has no poses
+    assert 0.3 * 50 - waited < s["scans_processed"] < 0.8 * 50 - waited  # the 5 s recording has 50 scans
     assert "bag_messages_skipped=" in out  # and the printed summary says so
 
 

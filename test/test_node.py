@@ -64,7 +64,8 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
     assert drops["scans_published"] == n_scans
     assert drops["scans_lost_transport"] == drops["scans_dropped_queue"] == drops["scans_rejected"] == 0
     assert node.pipeline.scans_received == n_scans  # no scan lost without --rate
-    assert len(odo) == node.counters["results_published"] == len(node.results) > 0.9 * n_scans
+    waited = node.pipeline.counters["scans_init_wait"]  # the static initialisation window has no poses
+    assert len(odo) == node.counters["results_published"] == len(node.results) > 0.9 * (n_scans - waited)
 
     # accuracy against ground truth (the motion must be long enough for the bound to mean something)
     gt = read_tum(sim_recording["groundtruth"])
@@ -200,7 +201,7 @@ def test_bad_input_keeps_node_alive_and_counted(sim_recording):
         node, pipe = rp.node, rp.node.pipeline
         rp.play(iter(first))
         n1 = len(rp.odometry)
-        assert n1 >= 25
+        assert n1 >= 25 - pipe.counters["scans_init_wait"]
         rp.play(iter(bad_phase))
         n2 = len(rp.odometry)
         assert node._worker.is_alive()

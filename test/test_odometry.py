@@ -24,7 +24,9 @@ def test_street_20s_ate_bound(street20, street_run):
     pipeline, results, _ = street_run
     m = ate_of(results, street20.gt)
     print("street 20 s ATE", m["ate_rmse_m"], "max", m["ate_max_m"])
-    assert len(results) >= len(street20.scans) - 2
+    # every scan has a pose but those of the static initialisation window (odometry.init_time at rest)
+    assert pipeline.counters["scans_init_wait"] <= 16
+    assert len(results) >= len(street20.scans) - pipeline.counters["scans_init_wait"] - 2
     assert m["coverage"] > 0.95
     assert m["ate_rmse_m"] < 0.05
     assert pipeline.counters["resets"] == 0
@@ -99,7 +101,7 @@ def test_looped_recording_resets_once_and_recovers(short_rec):
 
 
 def test_scans_wait_for_imu_then_process(short_rec):
-    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))
+    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600, "odometry.init_time": 0.0}))
     p = Pipeline(cfg)
     imu = short_rec.imu
     s0 = short_rec.scans[0]
@@ -125,3 +127,28 @@ def test_empty_and_nan_scans_are_skipped_and_counted(short_rec):
     assert p.counters["scans_skipped_empty"] == 2
     assert p.counters["nan_points"] >= 100
     assert np.all(np.isfinite(results[-1].p)) and n > 30
+
+
+@pytest.mark.parametrize("init_time", [0.0, 1.0])
+def test_static_initialisation_window(short_rec, init_time):
+    """At rest the IMU is averaged for odometry.init_time before the filter starts; the scans of that window
+    have no pose and are counted."""
+    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600, "odometry.init_time": init_time}))
+    p = Pipeline(cfg)
+    results = _feed(p, short_rec)
+    first = results[0]
+    assert first.status == "init"
+    assert max(init_time, 0.1) - 0.01 <= first.stamp <= init_time + 0.25
+    waited = p.counters["scans_init_wait"]
+    assert waited == round(first.stamp * cfg.preprocess.scan_rate) - 1 - p.counters["scans_skipped_init"]
+    assert len(results) == len(short_rec.scans) - waited - p.counters["scans_skipped_init"]
+
+
+def test_motion_ends_the_initialisation_window():
+    """A recording that starts while driving initialises at once instead of waiting init_time."""
+    rec = generate("street", seed=5, duration=5.0, lidar="hdl32", n_cols=600, t_rest=0.3)
+    cfg = Config.from_flat(dict(rec.params, **{"preprocess.Horizon_SCAN": 600, "odometry.init_time": 3.0}))
+    p = Pipeline(cfg)
+    results = _feed(p, rec)
+    assert results[0].stamp < 1.5  # well before the 3 s window: motion was detected
+    assert np.all(np.isfinite([r.p for r in results]))

@@ -98,6 +98,10 @@ class Pipeline:
         self._last_sample = None  # last IMU sample used (carried into the next propagation)
         self._acc_scale = 1.0
         self._scans_since_init = 0
+        self._init_t0 = self._init_t1 = 0.0  # the static initialisation window (see `_init_batch_moving`)
+        self._init_gyro_sum = np.zeros(3)
+        self._init_acc_sum = np.zeros(3)
+        self._init_n = 0
 
     def reset(self, reason: str, finish_pending: bool = True) -> None:
         """Clear filter, map and buffers (e.g. the bag looped); counted and logged once per event.
@@ -204,6 +208,7 @@ class Pipeline:
                 self._warn_once("imu_late", "scan processed without IMU up to its end (IMU late or missing; "
                                             "counted in scans_imu_late)")
             res = self._process_guarded(scan)
+            out.extend(self._take_ready())  # e.g. the scans that waited for the initialisation, in order
             if res is not None:
                 out.append(res)
         return out
@@ -265,9 +270,15 @@ class Pipeline:
 
         # --- IMU initialisation (static), first map from the first initialised scan
         if self.state is None:
+            moving = self._init_batch_moving(imu)
             self._initializer.add(imu)
             if not self._initializer.ready:
                 self.counters["scans_skipped_init"] += 1
+                return None
+            if not (moving or self._init_span() >= cfg.odometry.init_time):
+                # at rest: keep averaging (a 0.1 s mean leaves a tilt error of a few mrad that nothing corrects
+                # along an unobservable axis, e.g. a tunnel's); the scan has no pose yet and is counted
+                self.counters["scans_init_wait"] += 1
                 return None
             self.state, self.P, self._acc_scale = self._initializer.initialise()
             self._last_sample = self._initializer.last_sample
@@ -349,6 +360,29 @@ class Pipeline:
         return self._result(scan_end, pts_ds, pts_l, timings, status=status, n_eff=n_eff, degenerate=degenerate)
 
     # ------------------------------------------------------------------ helpers of `process`
+    def _init_span(self) -> float:
+        """Seconds of IMU the initialiser has averaged so far."""
+        return (self._init_t1 - self._init_t0) if self._init_n >= 2 else 0.0
+
+    def _init_batch_moving(self, imu: ImuSamples) -> bool:
+        """Does this IMU batch show motion against the samples averaged so far? (ends the static window)"""
+        if len(imu) == 0:
+            return False
+        if self._init_n == 0:
+            self._init_t0 = float(imu.t[0])
+        self._init_t1 = float(imu.t[-1])
+        moving = False
+        if self._init_n:
+            mg = self._init_gyro_sum / self._init_n
+            ma = self._init_acc_sum / self._init_n
+            dg = np.linalg.norm(imu.gyro.mean(axis=0) - mg)  # batch means: robust to white noise
+            da = np.linalg.norm(imu.acc.mean(axis=0) - ma) / max(np.linalg.norm(ma), 1e-9)
+            moving = bool(dg > 0.05 or da > 0.02)  # rad/s; ~0.2 m/s^2 of specific-force change
+        self._init_gyro_sum += imu.gyro.sum(axis=0)
+        self._init_acc_sum += imu.acc.sum(axis=0)
+        self._init_n += len(imu)
+        return moving
+
     def _lidar_covariance(self, pts_l: np.ndarray, point_normals: Optional[np.ndarray],
                           plane_normals_l: Optional[np.ndarray]) -> np.ndarray:
         """LiDAR-frame point covariance, eq. (5); surface terms only in the full model and with a plane normal."""

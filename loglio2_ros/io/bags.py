@@ -147,7 +147,7 @@ def _scan_mcap(path: Path, scan: _Scan) -> Iterator[tuple]:
                 return
             op = head[0]
             (length,) = struct.unpack_from("<Q", head, 1)
-            if length > size - f.tell():  # a record cannot extend past the end of the file: damage
+            if length > size - f.tell() and op != 0x06:  # only a (cut) chunk may run past the end: else damage
                 scan.truncated = True
                 return
             if op in (0x02, 0x0F):  # Footer, DataEnd: the summary section follows
@@ -556,9 +556,12 @@ class BagReader:
 
         Imu t is its header stamp (s). Unreadable messages are skipped and counted in `.skipped`.
         """
-        if lidar_topic == imu_topic:
-            raise BagError(f"topic {lidar_topic!r} is given as both the LiDAR and the IMU topic "
-                           f"(LiDAR needs {POINTCLOUD2}, IMU needs {IMU}); topics found: {self._describe_topics()}")
+        if lidar_topic == imu_topic:  # one dict key per topic below would hide one of the two type checks
+            self._check_topics([lidar_topic])
+            wrong = IMU if self._conns[lidar_topic] != IMU else POINTCLOUD2
+            raise BagError(f"topic {lidar_topic!r} has type {self._conns[lidar_topic]}, expected {wrong}: it is given "
+                           f"as both the LiDAR ({POINTCLOUD2}) and the IMU ({IMU}) topic; "
+                           f"topics found: {self._describe_topics()}")
         topics = self._check_topics([lidar_topic, imu_topic], {lidar_topic: POINTCLOUD2, imu_topic: IMU})
         for topic, msgtype, t_ns, raw, ros1 in self._iter(topics):
             try:

@@ -15,6 +15,7 @@ import array
 import collections
 import dataclasses
 import logging
+import signal
 import sys
 import threading
 import time
@@ -400,7 +401,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if argv is not None and (not args or args[0].startswith("-")):
         args.insert(0, "odom_node")  # rcl expects the program name first
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(name)s: %(message)s")
-    rclpy.init(args=args)
+    # Our own signal handling: rclpy's handler shuts the context down at once, under the feet of a worker that
+    # may be publishing (a crash at exit). Here SIGINT/SIGTERM only end the spin; the finally block then stops
+    # the worker, destroys the node and shuts the context down, in that order.
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = threading.Event()
+
+    def _interrupt(signum, frame):
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     handler = None
     try:
@@ -408,6 +420,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ConfigError as e:
         logging.getLogger(NODE_NAME).error("invalid parameters: %s", e)
         rclpy.try_shutdown()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
         return 2
     # route the library's logging through the node logger (one place, one format)
     handler = RosLogHandler(node.get_logger())
@@ -417,10 +431,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)  # short waits: a signal is seen within 0.1 s
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
         logging.getLogger(NODE_NAME).info("shutting down")  # the context may be gone: no rosout
         pkg_log.removeHandler(handler)
         pkg_log.propagate = True
