@@ -151,6 +151,16 @@ def plot_run(path: str, results: List[ScanResult], gt_path: Optional[str] = None
     plt.close(fig)
 
 
+_NO_POINTS = np.empty((0, 3), dtype=np.float32)
+
+
+def _pose_only(r: ScanResult) -> ScanResult:
+    """Drop the registered clouds of a result the runner only keeps for its outputs (poses, timings, flags):
+    a full-resolution hdl32 scan is ~240 kB, 1.4 GB per 10 minutes of bag."""
+    r.points_world = r.points_world_dense = _NO_POINTS
+    return r
+
+
 def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
     """Feed a bag to a fresh pipeline; returns (pipeline, results, wall_s, duration_s, skipped)."""
     from loglio2_ros.io.bags import open_bag
@@ -172,12 +182,12 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
         for kind, rec in records:
             if kind == "imu":
                 pipeline.add_imu(*rec)
-                results.extend(pipeline.poll())
+                results.extend(map(_pose_only, pipeline.poll()))
             else:
-                results.extend(pipeline.add_scan(rec))
+                results.extend(map(_pose_only, pipeline.add_scan(rec)))
                 if bar is not None:
                     bar.update(round(min(max(rec.stamp - start, 0.0), duration) - bar.n, 1))  # honours mininterval
-        results.extend(pipeline.flush())
+        results.extend(map(_pose_only, pipeline.flush()))
         wall = time.perf_counter() - t0
         if bar is not None:
             bar.close()

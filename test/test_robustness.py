@@ -918,7 +918,6 @@ def test_nothing_outlives_a_run(rec, events):
     assert all(r() is None for r in refs)
 
 
-@pytest.mark.xfail(strict=True, reason="F12 in /tmp/robustness_findings.md: run_pipeline_on_bag keeps every cloud")
 def test_offline_runner_does_not_hoard_clouds(clean_bag):
     """The offline runner keeps what the outputs need (poses, timings, flags), not every registered cloud:
     240 kB per hdl32 scan would be 1.4 GB per 10 minutes of bag (the node strips them the same way)."""

@@ -70,7 +70,7 @@ def run_once(rec, cfg: Config, skip: int = 3) -> dict:
     points = []
     pipeline, results, wall = run_pipeline_on_recording(rec, cfg, on_result=None)
     for k in pipeline.timings:
-        pipeline.timings[k] = pipeline.timings[k][skip:]
+        pipeline.timings[k] = list(pipeline.timings[k])[skip:]
     total = np.asarray(pipeline.timings["total"])
     duration = rec.scans[-1].stamp - rec.scans[0].stamp + 0.1
     return {

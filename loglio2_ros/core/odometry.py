@@ -24,6 +24,7 @@ from loglio2_ros.core.uncertainty import residual_variance
 
 log = logging.getLogger("loglio2_ros.odometry")
 
+TIMING_WINDOW = 36000  # scans (an hour at 10 Hz) kept for the timing statistics
 STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
 
 
@@ -75,7 +76,8 @@ class Pipeline:
         self.Q = np.diag(np.r_[np.full(3, cfg.noise_model.gyr_cov), np.full(3, cfg.noise_model.acc_cov),
                                np.full(3, cfg.noise_model.b_gyr_cov), np.full(3, cfg.noise_model.b_acc_cov)])
         self.counters: collections.Counter = collections.Counter()
-        self.timings: Dict[str, List[float]] = {s: [] for s in STAGES}
+        # per-stage ms of the last TIMING_WINDOW scans (bounded: a node runs for days)
+        self.timings: Dict[str, Deque[float]] = {s: collections.deque(maxlen=TIMING_WINDOW) for s in STAGES}
         self._warned: set = set()
         self.scans_received = 0
         self.scans_processed = 0
