@@ -27,9 +27,16 @@ Differences from the reference, on purpose:
 """
 import logging
 import math
+import os
 
-import numpy as np
-from numba import njit
+# The parallel kernels below run on numba's OpenMP pool. libgomp's default spin-waiting makes a
+# 2-thread region several times slower than serial when the cores are shared with other busy
+# processes; passive waiting keeps it no slower than serial there and ~2x faster on idle cores.
+# Read by libgomp when numba first launches a parallel region; an explicit setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -108,7 +115,7 @@ def _row_elevation_sin(rng, vec):
     return s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _fals_normals(rng, vec, half, min_valid, include_empty, out):
     """Per valid pixel n = M^-1 b over the (2 half + 1)^2 window, normalised, facing the sensor.
 
@@ -123,7 +130,7 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, out):
         sin_el = np.zeros(R)
     step = _TWO_PI / C
     n_fail = 0
-    for r in range(R):
+    for r in prange(R):  # rows are independent: each pixel writes only its own normal
         for c in range(C):
             out[r, c, 0] = np.nan
             out[r, c, 1] = np.nan
@@ -149,7 +156,11 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, out):
                 if rr < 0 or rr >= R:
                     continue
                 for dc in range(-half, half + 1):
-                    cc = (c + dc) % C  # horizontal wrap-around at 360 deg
+                    cc = c + dc  # horizontal wrap-around at 360 deg (|dc| < C: no modulo needed)
+                    if cc < 0:
+                        cc += C
+                    elif cc >= C:
+                        cc -= C
                     rho = rng[rr, cc]
                     if rho > 0.0:
                         v0 = vec[rr, cc, 0]
@@ -439,24 +450,31 @@ def _median_filter(nrm, half, out):
             _median_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
 
 
-@njit(cache=True, nogil=True)
+_MEDIAN_BLOCK = 512
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def _median_gather(nrm, half, pix, out):
     """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
-    `_median_filter` followed by `_gather`, without filtering pixels no kept point uses."""
+    `_median_filter` followed by `_gather`, without filtering pixels no kept point uses.
+    Blocks of points run in parallel, each with its own buffers (independent writes)."""
     C = nrm.shape[1]
     w = 2 * half + 1
-    buf0 = np.empty(w * w)
-    buf1 = np.empty(w * w)
-    buf2 = np.empty(w * w)
-    for i in range(pix.shape[0]):
-        p = pix[i]
-        if p < 0:
-            out[i, 0] = np.nan
-            out[i, 1] = np.nan
-            out[i, 2] = np.nan
-        else:
-            r = p // C
-            _median_one(nrm, r, p - r * C, half, buf0, buf1, buf2, out, i)
+    N = pix.shape[0]
+    n_blocks = (N + _MEDIAN_BLOCK - 1) // _MEDIAN_BLOCK
+    for blk in prange(n_blocks):
+        buf0 = np.empty(w * w)
+        buf1 = np.empty(w * w)
+        buf2 = np.empty(w * w)
+        for i in range(blk * _MEDIAN_BLOCK, min(N, (blk + 1) * _MEDIAN_BLOCK)):
+            p = pix[i]
+            if p < 0:
+                out[i, 0] = np.nan
+                out[i, 1] = np.nan
+                out[i, 2] = np.nan
+            else:
+                r = p // C
+                _median_one(nrm, r, p - r * C, half, buf0, buf1, buf2, out, i)
 
 
 @njit(cache=True, nogil=True)
@@ -508,6 +526,8 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     median = int(median)
     if median < 0 or (median > 1 and median % 2 == 0):
         raise ValueError(f"median must be 0, 1 or odd, got {median}")
+    if window > n_cols or median > n_cols:
+        raise ValueError(f"window ({window}) and median ({median}) must not exceed n_cols ({n_cols})")
     if min_valid is None:
         min_valid = (window * window + 1) // 2
     min_valid = max(3, int(min_valid))
