@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import resource
 import time
 from pathlib import Path
@@ -15,7 +14,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from loglio2_ros.core.config import Config, ConfigError
-from loglio2_ros.core.odometry import STAGES, Pipeline, ScanResult
+from loglio2_ros.core.odometry import STAGES, Pipeline, ScanResult  # noqa: F401 (STAGES re-exported)
 
 log = logging.getLogger("loglio2_ros.replay")
 
@@ -48,50 +47,25 @@ def config_from_args(args) -> Config:
     return Config.from_flat(overrides, source="command line")
 
 
-# always in the summary, zero or not, so "0 dropped" reads differently from "not tracked"
-STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_det_range", "scans_skipped_empty",
-                     "scans_skipped_init", "scans_init_wait", "scans_skipped_future_stamp", "scans_skipped_bad_stamp", "scans_imu_late",
-                     "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
-                     "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
-                     "no_effective_points", "bag_messages_skipped")
-
-
-def _stats(values: List[float]) -> Dict[str, Optional[float]]:
-    if not values:
-        return {"mean": None, "p95": None}
-    a = np.asarray(values)
-    return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95))}
-
-
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def build_summary(pipeline: Pipeline, results: List[ScanResult], wall_s: float, duration_s: float,
-                  gt_path: Optional[str] = None, est_path: Optional[str] = None, extra: Optional[dict] = None) -> dict:
+                  gt_path: Optional[str] = None, extra: Optional[dict] = None) -> dict:
     """The summary JSON of a run (offline replay, node replay and benchmarks write the same fields)."""
-    timing = {stage: _stats(pipeline.timings.get(stage, [])) for stage in STAGES}
-    summary = {
-        "scans": int(pipeline.scans_received),
-        "scans_processed": int(pipeline.scans_processed),
+    summary = pipeline.summary()
+    summary.update({
         "duration_s": float(duration_s),
         "wall_s": float(wall_s),
         "realtime_factor": float(duration_s / wall_s) if wall_s > 0 else None,
-        "timing_ms": timing,
-        "counters": {k: int(v) for k, v in sorted({**dict.fromkeys(STANDARD_COUNTERS, 0),
-                                                   **pipeline.counters}.items())},
-        "map": pipeline.voxel_map.stats(),
-        "mode": pipeline.mode,
-        "degenerate_scans": int(pipeline.counters.get("degenerate_scans", 0)),
         "peak_rss_mb": peak_rss_mb(),
         "ate_rmse_m": None,
-    }
+    })
     if gt_path and results:
-        from loglio2_ros.io.trajectory import Trajectory, evaluate, read_tum
+        from loglio2_ros.io.trajectory import read_tum
 
-        est = Trajectory(np.array([r.stamp for r in results]), np.array([r.p for r in results]),
-                         np.array([r.quat for r in results]))
-        metrics = evaluate(read_tum(gt_path), est)
+        metrics = ate_of(results, read_tum(gt_path))
         summary.update({"ate_rmse_m": metrics["ate_rmse_m"], "ate_max_m": metrics["ate_max_m"],
                         "rel_drift_pct": metrics.get("rel_drift_pct"), "coverage": metrics.get("coverage")})
     if extra:
@@ -118,12 +92,11 @@ def plot_run(path: str, results: List[ScanResult], gt_path: Optional[str] = None
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.3, 1]})
     ax = axes[0]
     if gt_path:
-        from loglio2_ros.io.trajectory import Trajectory, align_umeyama, read_tum
+        from loglio2_ros.io.trajectory import align_umeyama, interpolate, read_tum
 
         gt = read_tum(gt_path)
-        t_est = np.array([r.stamp for r in results])
-        gt_at = np.stack([np.interp(t_est, gt.t, gt.xyz[:, k]) for k in range(3)], axis=1)
-        R, t = align_umeyama(gt_at, est)
+        ok, gt_at, _ = interpolate(gt, np.array([r.stamp for r in results]))
+        R, t = align_umeyama(gt_at[ok], est[ok])
         gt_local = (gt.xyz - t) @ R  # ground truth brought into the estimate's frame
         ax.plot(gt_local[:, 0], gt_local[:, 1], "k--", lw=1.5, label="ground truth")
     ax.plot(est[:, 0], est[:, 1], "C0-", lw=1.5, label="loglio2_ros")

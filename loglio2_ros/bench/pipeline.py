@@ -67,7 +67,6 @@ def _stage_stats(timings) -> dict:
 def run_once(rec, cfg: Config, skip: int = 3) -> dict:
     from loglio2_ros.replay import ate_of, peak_rss_mb, run_pipeline_on_recording
 
-    points = []
     pipeline, results, wall = run_pipeline_on_recording(rec, cfg, on_result=None)
     for k in pipeline.timings:
         pipeline.timings[k] = list(pipeline.timings[k])[skip:]

@@ -13,7 +13,7 @@ import collections
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Deque, Dict, List, Optional, Tuple
+from typing import Deque, Dict, List, Optional
 
 import numpy as np
 
@@ -25,6 +25,14 @@ from loglio2_ros.core.uncertainty import residual_variance
 log = logging.getLogger("loglio2_ros.odometry")
 
 TIMING_WINDOW = 36000  # scans (an hour at 10 Hz) kept for the timing statistics
+# always in the summary, zero or not, so "0 dropped" reads differently from "not tracked"
+STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_det_range", "scans_skipped_empty",
+                     "scans_skipped_init", "scans_init_wait", "scans_skipped_future_stamp", "scans_skipped_bad_stamp", "scans_imu_late",
+                     "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
+                     "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
+                     "no_effective_points", "bag_messages_skipped")
+
+
 STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
 
 
@@ -43,10 +51,6 @@ class ScanResult:
     degenerate: bool = False
     n_effective: int = 0
     status: str = "ok"  # ok | init | no_effective_points | reset
-
-
-class _Counters(collections.Counter):
-    pass
 
 
 class Pipeline:
@@ -294,7 +298,6 @@ class Pipeline:
 
         # --- forward propagation (FAST-LIO2 midpoint) and backward undistortion to the scan end
         t1 = time.perf_counter()
-        state_prev, P_prev = self.state, self.P
         state, P, traj = self._imu_mod.propagate(
             self.state, self.P, imu, self._t_last, scan_end, self.Q, self._acc_scale,
             last_sample=self._last_sample, max_gap=cfg.odometry.imu_max_gap)
@@ -463,6 +466,21 @@ class Pipeline:
                           n_effective=n_eff, status=status)
 
     def summary(self) -> dict:
-        from loglio2_ros.replay import build_summary
+        """Scans, per-stage timing (mean/p95 ms), counters (the standard ones always present), map, mode."""
+        return {
+            "scans": int(self.scans_received),
+            "scans_processed": int(self.scans_processed),
+            "timing_ms": {stage: _stats(self.timings.get(stage, [])) for stage in STAGES},
+            "counters": {k: int(v) for k, v in sorted({**dict.fromkeys(STANDARD_COUNTERS, 0),
+                                                       **self.counters}.items())},
+            "map": self.voxel_map.stats(),
+            "mode": self.mode,
+            "degenerate_scans": int(self.counters.get("degenerate_scans", 0)),
+        }
 
-        return build_summary(self, [], wall_s=0.0, duration_s=0.0)
+
+def _stats(values: List[float]) -> Dict[str, Optional[float]]:
+    if not values:
+        return {"mean": None, "p95": None}
+    a = np.asarray(values)
+    return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95))}

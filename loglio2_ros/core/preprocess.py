@@ -7,7 +7,6 @@ Every point that is dropped is counted in `PreprocessedScan.counters`.
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 from numba import njit

@@ -16,7 +16,7 @@ import logging
 import numpy as np
 from numba import njit
 
-from .scenes import BOX, CYL, QUAD
+from .scenes import BOX, QUAD
 
 log = logging.getLogger(__name__)
 
