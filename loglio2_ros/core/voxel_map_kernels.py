@@ -19,8 +19,10 @@ import glob
 import logging
 import os
 
-import numpy as np
-from numba import njit
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see core/ring_fals.py
+
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 from loglio2_ros.core import plane as _plane
 from loglio2_ros.core.plane import plane_apply_rigorous_nb, plane_flip_normal_nb, plane_lufa_step_nb
@@ -655,10 +657,42 @@ def _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_v
     return best, best_r, best_s2, best_score
 
 
+_ASSOC_BLOCK = 256
+
+
 @njit(cache=True, nogil=True)
+def _neighbour_key(p, vs, k):
+    """Packed key of the one neighbouring root to search: the face nearest to p among those beyond
+    the quarter length of its own root k (modified in place); -1 when p is in the central part."""
+    q = vs / 4.0
+    axis = -1
+    step = 0
+    margin = 1e300
+    for a in range(3):
+        d = p[a] - (k[a] + 0.5) * vs
+        if d > q and 0.5 * vs - d < margin:
+            margin = 0.5 * vs - d
+            axis = a
+            step = 1
+        elif d < -q and 0.5 * vs + d < margin:
+            margin = 0.5 * vs + d
+            axis = a
+            step = -1
+    if axis < 0:
+        return np.int64(-1)
+    k[axis] += step
+    return pack_key(k[0], k[1], k[2])
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
                      valid, normal, center, residual, sigma2, plane_cov):
-    """Per point: own root voxel, then (if nothing matched) one neighbouring root in metric coordinates."""
+    """Per point: own root voxel, then (if nothing matched) one neighbouring root in metric coordinates.
+
+    The hash lookups run serially; the subtree searches run in parallel over blocks of points, each
+    block with its own scratch buffers (every point writes only its own outputs: bit-identical to
+    the serial form).
+    """
     n_child = S[2]
     n_state = S[3]
     n_view = S[11]
@@ -669,77 +703,102 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
     n_flags = S[18]
     vs = fp[P_VOXEL]
     max_layer = ip[I_MAX_LAYER]
-    stack = np.empty(8 * (max_layer + 2) + 8, dtype=np.int64)
-    av = np.empty(3)
-    nv = np.empty(3)
-    k = np.empty(3, dtype=np.int64)
     N = points.shape[0]
-    n_valid = 0
+    roots = np.empty(N, dtype=np.int64)     # own root node, -1 none; -2 no key (non-finite / range)
+    best = np.empty(N, dtype=np.int64)
+    keys2 = np.empty(N, dtype=np.int64)     # neighbour root key to look up, -1 none
+    # phase 1 (serial): own root of every point
+    k = np.empty(3, dtype=np.int64)
     last_key = np.int64(-2)
     last_root = np.int64(-1)
     for i in range(N):
         p = points[i]
-        valid[i] = False
         key = np.int64(-1)
         if np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2]):
             for a in range(3):
                 k[a] = root_index(p[a], vs)
             key = pack_key(k[0], k[1], k[2])
-        best = -1
-        r = 0.0
-        s2 = 0.0
-        if key >= 0:
-            root = -1
-            if key == last_key:
-                root = last_root
-            elif key in D:
-                root = D[key]
-            last_key = key
-            last_root = root
-            if root >= 0:
-                best, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
-                                                      p_cov, n_view, n_flags, root, p, covs[i], fp,
-                                                      use_sensor, sensor, stack, av, nv)
-            if best < 0:
-                # one neighbour: the face nearest to p among those beyond the quarter length
-                q = vs / 4.0
-                axis = -1
-                step = 0
-                margin = 1e300
-                for a in range(3):
-                    d = p[a] - (k[a] + 0.5) * vs
-                    if d > q and 0.5 * vs - d < margin:
-                        margin = 0.5 * vs - d
-                        axis = a
-                        step = 1
-                    elif d < -q and 0.5 * vs + d < margin:
-                        margin = 0.5 * vs + d
-                        axis = a
-                        step = -1
-                if axis >= 0:
-                    k[axis] += step
-                    key2 = pack_key(k[0], k[1], k[2])
-                    if key2 >= 0:
-                        if key2 in D:
-                            root2 = D[key2]
-                            best, r, s2, sc = _best_plane_in_tree(
-                                n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_view, n_flags,
-                                root2, p, covs[i], fp, use_sensor, sensor, stack, av, nv)
-        if best >= 0:
-            valid[i] = True
-            n_valid += 1
-            for a in range(3):
-                normal[i, a] = p_evecs[best, a, 0]
-                center[i, a] = p_center[best, a]
-            residual[i] = r
-            sigma2[i] = s2
-            plane_cov[i] = p_cov[best]
-        else:
-            normal[i, :] = 0.0
-            center[i, :] = 0.0
+        if key < 0:
+            roots[i] = -2
+            continue
+        root = np.int64(-1)
+        if key == last_key:
+            root = last_root
+        elif key in D:
+            root = D[key]
+        last_key = key
+        last_root = root
+        roots[i] = root
+    # phase 2 (parallel): own subtree; points without a match get a neighbour key (keys2)
+    n_blocks = (N + _ASSOC_BLOCK - 1) // _ASSOC_BLOCK
+    for blk in prange(n_blocks):
+        stack = np.empty(8 * (max_layer + 2) + 8, dtype=np.int64)
+        av = np.empty(3)
+        nv = np.empty(3)
+        kb = np.empty(3, dtype=np.int64)
+        for i in range(blk * _ASSOC_BLOCK, min(N, (blk + 1) * _ASSOC_BLOCK)):
+            best[i] = -1
+            keys2[i] = -1
             residual[i] = 0.0
             sigma2[i] = 0.0
-            plane_cov[i] = 0.0
+            root = roots[i]
+            if root == -2:
+                continue
+            p = points[i]
+            if root >= 0:
+                b, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
+                                                   p_cov, n_view, n_flags, root, p, covs[i], fp,
+                                                   use_sensor, sensor, stack, av, nv)
+                best[i] = b
+                residual[i] = r
+                sigma2[i] = s2
+            roots[i] = -2
+            if best[i] < 0:
+                for a in range(3):
+                    kb[a] = root_index(p[a], vs)
+                keys2[i] = _neighbour_key(p, vs, kb)
+    # phase 3 (serial): neighbour roots
+    for i in range(N):
+        key2 = keys2[i]
+        if key2 >= 0:
+            if key2 in D:
+                roots[i] = D[key2]
+    # phase 4 (parallel): neighbour subtrees, then the outputs
+    for blk in prange(n_blocks):
+        stack = np.empty(8 * (max_layer + 2) + 8, dtype=np.int64)
+        av = np.empty(3)
+        nv = np.empty(3)
+        for i in range(blk * _ASSOC_BLOCK, min(N, (blk + 1) * _ASSOC_BLOCK)):
+            if roots[i] >= 0:
+                b, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
+                                                   p_cov, n_view, n_flags, roots[i], points[i],
+                                                   covs[i], fp, use_sensor, sensor, stack, av, nv)
+                best[i] = b
+                residual[i] = r
+                sigma2[i] = s2
+            bi = best[i]
+            if bi >= 0:
+                valid[i] = True
+                for a in range(3):
+                    normal[i, a] = p_evecs[bi, a, 0]
+                    center[i, a] = p_center[bi, a]
+                for a in range(6):
+                    for c in range(6):
+                        plane_cov[i, a, c] = p_cov[bi, a, c]
+            else:
+                valid[i] = False
+                residual[i] = 0.0
+                sigma2[i] = 0.0
+                for a in range(3):
+                    normal[i, a] = 0.0
+                    center[i, a] = 0.0
+                for a in range(6):
+                    for c in range(6):
+                        plane_cov[i, a, c] = 0.0
+    n_valid = 0
+    for i in range(N):
+        if best[i] >= 0:
+            n_valid += 1
     return n_valid
 
 
