@@ -25,15 +25,19 @@ Angles are sign-insensitive (|cos|): normals from Ring FALS face the sensor, vox
 either sign. Rows of ``plane_normals`` / ``point_normals`` holding NaN mean "no normal" for that point.
 """
 import logging
+import os
 
-import numpy as np
-from numba import njit
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see core/ring_fals.py
+
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 from .so3 import skew
 
 log = logging.getLogger(__name__)
 
 COS_INCIDENT_MIN = np.cos(np.deg2rad(75.0))  # the reference's incident_cos_min (alpha clamped at 75 deg)
+_BLOCK = 256  # points per parallel block (each block has its own scratch; rows are independent)
 
 
 @njit(cache=True, nogil=True)
@@ -71,34 +75,35 @@ def surface_covariance_nb(ray, d, sigma_omega, plane_normal, point_normal, rough
                 out[a, a] += s_o
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _point_covariance_nb(points, sigma_d, sigma_omega, plane_normals, point_normals, roughness_eta,
                          incident_scale, incident_max):
     n = points.shape[0]
     out = np.zeros((n, 3, 3))
     has_plane = plane_normals.shape[0] > 0
     has_pn = point_normals.shape[0] > 0
-    nan3 = np.full(3, np.nan)
-    ray = np.empty(3)
     sd2 = sigma_d * sigma_d
     sw2 = sigma_omega * sigma_omega
-    for i in range(n):
-        d = np.sqrt(points[i, 0] ** 2 + points[i, 1] ** 2 + points[i, 2] ** 2)
-        if d == 0.0:  # no ray: isotropic range noise only
+    for blk in prange((n + _BLOCK - 1) // _BLOCK):
+        nan3 = np.full(3, np.nan)
+        ray = np.empty(3)
+        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
+            d = np.sqrt(points[i, 0] ** 2 + points[i, 1] ** 2 + points[i, 2] ** 2)
+            if d == 0.0:  # no ray: isotropic range noise only
+                for a in range(3):
+                    out[i, a, a] = sd2
+                continue
             for a in range(3):
-                out[i, a, a] = sd2
-            continue
-        for a in range(3):
-            ray[a] = points[i, a] / d
-        sphi2 = d * d * sw2  # sigma_phi = d sigma_omega
-        for a in range(3):
-            for b in range(3):
-                vv = ray[a] * ray[b]
-                out[i, a, b] = sd2 * vv + sphi2 * ((1.0 if a == b else 0.0) - vv)  # eq. (5), first two terms
-        if has_plane:
-            surface_covariance_nb(ray, d, sigma_omega, plane_normals[i],
-                                  point_normals[i] if has_pn else nan3,
-                                  roughness_eta, incident_scale, incident_max, out[i])
+                ray[a] = points[i, a] / d
+            sphi2 = d * d * sw2  # sigma_phi = d sigma_omega
+            for a in range(3):
+                for b in range(3):
+                    vv = ray[a] * ray[b]
+                    out[i, a, b] = sd2 * vv + sphi2 * ((1.0 if a == b else 0.0) - vv)  # eq. (5), first two terms
+            if has_plane:
+                surface_covariance_nb(ray, d, sigma_omega, plane_normals[i],
+                                      point_normals[i] if has_pn else nan3,
+                                      roughness_eta, incident_scale, incident_max, out[i])
     return out
 
 
@@ -200,7 +205,7 @@ def _skew_into(v, K):
     K[2, 2] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_pos_LI, bug):
     # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
@@ -211,36 +216,37 @@ def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_
     P_rot_w = R @ P_rot @ R.T
     base = R @ P_pos_LI @ R.T + P_pos
     has_ext = np.any(P_rot_LI != 0.0)
-    K = np.empty((3, 3))
-    S = np.empty((3, 3))
-    pl = np.empty(3)
-    pw = np.empty(3)
-    for i in range(n):
-        for a in range(3):
-            pl[a] = points_l[i, a]
-        if bug:  # reference: prepareMapping passes the world point as p_L
-            pb0 = R_LI @ points_l[i] + t_LI
-            pw0 = R @ pb0 + p
+    for blk in prange((n + _BLOCK - 1) // _BLOCK):
+        K = np.empty((3, 3))
+        S = np.empty((3, 3))
+        pl = np.empty(3)
+        pw = np.empty(3)
+        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
             for a in range(3):
-                pl[a] = pw0[a]
-        for a in range(3):  # R p_b = R_wl p_L + R t_LI
-            acc = 0.0
-            for b in range(3):
-                acc += R_wl[a, b] * pl[b] + R[a, b] * t_LI[b]
-            pw[a] = acc
-        for a in range(3):
-            for b in range(3):
-                S[a, b] = covs_l[i, a, b]
-        if has_ext:
-            _skew_into(pl, K)
-            _sandwich_add(K, P_rot_LI, S)
-        o = out[i]
-        for a in range(3):
-            for b in range(3):
-                o[a, b] = base[a, b]
-        _sandwich_add(R_wl, S, o)
-        _skew_into(pw, K)
-        _sandwich_add(K, P_rot_w, o)
+                pl[a] = points_l[i, a]
+            if bug:  # reference: prepareMapping passes the world point as p_L
+                pb0 = R_LI @ points_l[i] + t_LI
+                pw0 = R @ pb0 + p
+                for a in range(3):
+                    pl[a] = pw0[a]
+            for a in range(3):  # R p_b = R_wl p_L + R t_LI
+                acc = 0.0
+                for b in range(3):
+                    acc += R_wl[a, b] * pl[b] + R[a, b] * t_LI[b]
+                pw[a] = acc
+            for a in range(3):
+                for b in range(3):
+                    S[a, b] = covs_l[i, a, b]
+            if has_ext:
+                _skew_into(pl, K)
+                _sandwich_add(K, P_rot_LI, S)
+            o = out[i]
+            for a in range(3):
+                for b in range(3):
+                    o[a, b] = base[a, b]
+            _sandwich_add(R_wl, S, o)
+            _skew_into(pw, K)
+            _sandwich_add(K, P_rot_w, o)
     return out
 
 
