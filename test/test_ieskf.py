@@ -273,3 +273,85 @@ def test_weak_biased_direction_is_suppressed():
     for x in (x_s, x_k):  # the observed directions converge either way
         assert np.abs(x.p[1:] - true.p[1:]).max() < 1e-3
         assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 0.05
+
+
+def _degenerate_linear_problem(rng, mix=0.0):
+    """A linear measurement of [p, theta] that carries (almost) nothing along world x, and a prior whose
+    p_x, v_x, b_a are strongly correlated with the observed p_y, p_z, theta -> (prior, P, H, fn)."""
+    prior = State(so3.exp(np.array([0.1, -0.2, 0.9])), np.array([1.0, 2.0, 0.3]), np.array([0.4, 0.1, 0.0]),
+                  np.array([0.01, 0.0, -0.01]), np.array([0.02, 0.05, 0.0]), np.array([0.0, 0.0, -9.81]))
+    L = rng.normal(size=(18, 18))
+    s = np.r_[np.full(3, 0.1), np.full(3, 0.01), np.full(3, 0.3), np.full(3, 0.003), np.full(3, 0.03),
+              np.full(3, 0.01)]
+    P = s[:, None] * (L @ L.T / 18 + 0.05 * np.eye(18)) * s[None, :]
+    P[0, 0] += 1.0  # a large variance along the axis, as after seconds of IMU-only prediction
+    m = 300
+    H = rng.normal(size=(m, 6))
+    H[:, 0] = mix * H[:, 1] + (1e-4 * rng.normal(size=m) if mix else 0.0)
+    r_inv = np.full(m, 1.0 / 0.02 ** 2)
+    z0 = 0.02 * rng.normal(size=m) + 0.01  # noisy and biased
+
+    def fn(x):
+        return H, z0 - H @ x.boxminus(prior)[:6], r_inv
+    return prior, P, H, r_inv, z0, fn
+
+
+def _axis_components(x, a, R):
+    """p, v along the world axis a and b_a along R^T a (the bias that integrates into a; R of the prediction)."""
+    return np.array([x.p @ a, x.v @ a, x.ba @ (R.T @ a)])
+
+
+def test_suppressed_update_leaves_the_unobservable_subspace_at_the_prior():
+    """Weak axis exactly world x: p_x, v_x and b_a along R^T x are only reachable through the prior's
+    cross-covariances. The suppressed update leaves them at the prediction (the plain update moves them),
+    and its covariance is the Joseph form of the Schmidt gain, computed here with dense m x m matrices."""
+    rng = np.random.default_rng(21)
+    prior, P, H, r_inv, z0, fn = _degenerate_linear_problem(rng)
+    a = np.array([1.0, 0.0, 0.0])
+    c0 = _axis_components(prior, a, prior.R)
+    x_s, P_s, i_s = ieskf.iterated_update(prior, P, fn, max_iter=4, eps=0.0)
+    x_k, _, i_k = ieskf.iterated_update(prior, P, fn, max_iter=4, eps=0.0, suppress_ratio=0.0)
+    assert i_s["n_suppressed"] == 1 and i_s["n_frozen"] == 3 and i_k["n_frozen"] == 0
+    assert np.abs(_axis_components(x_s, a, prior.R) - c0).max() < 1e-10
+    assert np.abs(_axis_components(x_k, a, prior.R) - c0).min() > 2e-3  # the leak the suppression must stop
+    # the observed directions still converge to the least-squares answer of the measurement
+    assert np.abs(x_s.boxminus(x_k)[1:6]).max() < 0.05 * np.abs(x_k.boxminus(prior)[1:6]).max()
+    # dense Schmidt-Kalman step (one iteration from the prior): K' = (I - N N^T) K, Joseph form
+    N = np.zeros((18, 3))
+    N[0, 0] = N[6, 1] = 1.0
+    N[12:15, 2] = prior.R.T @ a
+    H18 = np.zeros((H.shape[0], 18))
+    H18[:, :6] = H
+    K = P @ H18.T @ np.linalg.inv(H18 @ P @ H18.T + np.diag(1.0 / r_inv))
+    Kp = (np.eye(18) - N @ N.T) @ K
+    IKH = np.eye(18) - Kp @ H18
+    P_d = IKH @ P @ IKH.T + Kp @ np.diag(1.0 / r_inv) @ Kp.T
+    x_d = prior.boxplus(Kp @ z0)
+    x_1, P_1, _ = ieskf.iterated_update(prior, P, fn, max_iter=1)
+    T = np.eye(18)
+    T[3:6, 3:6] = so3.right_jacobian(x_1.boxminus(prior)[3:6])
+    assert np.abs(x_1.boxminus(x_d)).max() < 1e-9
+    assert np.abs(P_1 - T @ P_d @ T.T).max() < 1e-9 * np.abs(P).max()
+    assert np.abs(N.T @ P_s @ N - N.T @ P @ N).max() < 1e-12  # the frozen block keeps its prior covariance
+    assert np.linalg.eigvalsh(P_s).min() > 0
+
+
+def test_suppressed_update_ignores_the_axis_in_strong_combinations():
+    """Tunnel-like: the weak direction is not block-aligned (p_x mixed into the p_y columns), so the strong
+    directions left after removing it still touch p_x; with a large variance along the axis a plain
+    suppression of A would resolve their residuals by moving p_x. p, v, b_a along the weak axis (the
+    position part of the weakest eigenvector of the lever-scaled information) stay at the prediction."""
+    rng = np.random.default_rng(22)
+    prior, P, H, r_inv, z0, fn = _degenerate_linear_problem(rng, mix=0.02)
+    A = H.T @ (r_inv[:, None] * H)
+    d = ieskf._lever_scale(A)
+    w = np.linalg.eigh(A * d[:, None] * d[None, :])[1][:, 0]
+    a = w[:3] / np.linalg.norm(w[:3])
+    assert abs(a[1]) > 0.01  # really not block-aligned
+    c0 = _axis_components(prior, a, prior.R)
+    x_s, P_s, i_s = ieskf.iterated_update(prior, P, fn, max_iter=4, eps=0.0)
+    x_k, _, _ = ieskf.iterated_update(prior, P, fn, max_iter=4, eps=0.0, suppress_ratio=0.0)
+    assert i_s["n_suppressed"] == 1 and i_s["n_frozen"] == 3
+    assert np.abs(_axis_components(x_s, a, prior.R) - c0).max() < 1e-10
+    assert np.abs(_axis_components(x_k, a, prior.R) - c0).min() > 2e-3
+    assert P_s[0, 0] > 0.99 * P[0, 0] and np.linalg.eigvalsh(P_s).min() > 0

@@ -5,7 +5,6 @@ The long 60 s accuracy target is not met yet (see the report of this piece); the
 import dataclasses
 
 import numpy as np
-import pytest
 
 from loglio2_ros.core import ieskf
 
@@ -34,10 +33,9 @@ def test_align_limits_match_no_suppression_and_truncation():
     assert abs(w @ A1 @ w) < 1e-9 * np.abs(A).max() and abs(w @ b1) < 1e-9 * np.abs(b).max()
 
 
-@pytest.mark.xfail(strict=True, reason="known leak: with the weak axis left to the prediction, a static sensor that "
-                                       "sees the same tunnel scan again and again drifts along the axis (0.85 m in "
-                                       "1.5 s at HEAD); see the tunnel report")
 def test_static_identical_scans_do_not_drift():
+    """A static sensor seeing the same tunnel scan 15 times stays put: with the weak axis left to the prediction
+    (Schmidt update) nothing moves p/v along it (it drifted 0.45-0.85 m in 1.5 s before)."""
     from loglio2_ros.core.config import Config
     from loglio2_ros.replay import run_pipeline_on_recording
     from loglio2_ros.sim import generate

@@ -241,6 +241,36 @@ def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0
     return At_k / d[:, None] / d[None, :], bt_k / d, n_weak, int(graz.shape[0] - np.count_nonzero(graz))
 
 
+def _frozen_basis(A, ratio, R):
+    """N (18, k), orthonormal: the error-state components left exactly at the prediction (Schmidt/"consider" update).
+
+    The weak directions W of the lever-arm-normalised 6x6 information (as in `_suppress_weak_directions`) are
+    classified by their dominant part. A translation-type weak direction (|W_p|^2 >= 1/2) with unit world
+    axis a freezes p, v along a and b_a along R^T a (the accelerometer bias that integrates into a); a
+    rotation-type one with unit body axis c freezes theta and b_g along c. Removing W from A alone is not
+    enough: the strong directions left in A still hold a small component along the weak axis (W is not
+    exactly block-aligned, e.g. 0.012 on p_y), and with the large prior variance along the axis the update
+    resolves mm residuals of those strong combinations by moving p (and v through Cov(p, v)) by decimetres.
+    """
+    d = _lever_scale(A)
+    lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
+    weak = lam <= ratio * max(lam[-1], 1e-300)
+    if not weak.any():
+        return np.zeros((DIM, 0))
+    W = V[:, weak]
+    cols = []
+    for blk, targets in ((slice(0, 3), ((P_SL, None), (V_SL, None), (BA_SL, R.T))),
+                         (slice(3, 6), ((THETA_SL, None), (BG_SL, None)))):
+        U, sv, _ = np.linalg.svd(W[blk], full_matrices=False)
+        keep = sv ** 2 >= 0.5 if blk.start == 0 else sv ** 2 > 0.5
+        for a in U[:, keep].T:
+            for sl, rot in targets:
+                c = np.zeros(DIM)
+                c[sl] = a if rot is None else rot @ a
+                cols.append(c)
+    return np.array(cols).T if cols else np.zeros((DIM, 0))
+
+
 def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, eps: float = 1e-3,
                     min_effective: int = 5, degenerate_ratio: float = 1e-2, suppress_ratio: float = 1e-2,
                     suppress_align: float = 1.0):
@@ -286,7 +316,7 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     info = {"iterations": 0, "converged": False, "effective": 0, "skipped": False, "n_invalid": 0,
             "hessian_eigs": {"full": np.zeros(6), "pos": np.zeros(3), "rot": np.zeros(3)},
             "degenerate": True, "degenerate_rot": True, "delta_norm": 0.0, "n_suppressed": 0,
-            "n_aligned": 0}
+            "n_aligned": 0, "n_frozen": 0}
     last = None
     I6 = np.eye(6)
     for it in range(max_iter):
@@ -309,27 +339,46 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
         A = H.T @ (r_inv[:, None] * H)
         b = H.T @ (r_inv * z)
         A_raw = A
+        N = None
         if suppress_ratio > 0:
+            if suppress_align >= 1.0:
+                N = _frozen_basis(A, suppress_ratio, x_prop.R)
+                if N.shape[1] == 0:
+                    N = None
             A, b, info["n_suppressed"], info["n_aligned"] = _suppress_weak_directions(
                 A, b, suppress_ratio, H, z, r_inv, suppress_align)
         Pc = P_J[:, :6]
         S = I6 + A @ Pc[:6, :]
         WA = np.linalg.solve(S, A)  # (I + A P11)^-1 A  (symmetric)
         Wb = np.linalg.solve(S, b)
+        if N is not None:
+            Pc = Pc - N @ (N.T @ Pc)  # Schmidt gain K' = (I - N N^T) K: no gain into the frozen components
         KH6 = Pc @ WA  # K H = [KH6, 0]
         delta = Pc @ Wb + KH6 @ mu[:6] - mu  # eq. (23): the Gauss-Newton step of the MAP, in Kalman form
+        if N is not None:
+            # x_prop [+] mu stays on the prediction along N exactly (mu's own N-part comes from an earlier
+            # iteration with a slightly different N)
+            delta -= N @ (N.T @ (delta + mu))
         if not np.isfinite(delta).all():
             log.warning("iEKF update produced a non-finite increment: update skipped, state kept")
             info.update(skipped=True, effective=m)
             return state.copy(), P.copy(), info
         x = x.boxplus(delta)
-        last = (P_J, Pc, WA, A_raw, delta, m)
+        last = (P_J, P_J[:, :6], WA, A_raw, delta, m, N)
         info["iterations"] = it + 1
         if np.all(np.abs(delta) < eps):
             info["converged"] = True
             break
-    P_J, Pc, WA, A, delta, m = last
-    P_post = P_J - Pc @ WA @ Pc.T  # (I - K H) P_J
+    P_J, Pc, WA, A, delta, m, N = last
+    X = Pc @ WA @ Pc.T
+    P_post = P_J - X  # (I - K H) P_J
+    if N is not None:
+        # Joseph form of the Schmidt gain K' = (I - N N^T) K:
+        # (I - K'H) P_J (I - K'H)^T + K' R K'^T = P_J - X + N N^T X N N^T (X = K H P_J), so the frozen
+        # block keeps its prior variance and its cross-covariances are those of the optimal update
+        NX = N.T @ X @ N
+        P_post = P_post + N @ NX @ N.T
+    info["n_frozen"] = 0 if N is None else int(N.shape[1])
     T = np.eye(DIM)
     T[THETA_SL, THETA_SL] = so3.right_jacobian(np.ascontiguousarray(delta[THETA_SL]))
     P_post = T @ P_post @ T.T
