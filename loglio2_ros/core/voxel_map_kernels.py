@@ -92,7 +92,8 @@ M_LUFA_FAIL = 14
 M_NEW_ROOTS = 15
 M_PRUNED_ROOTS = 16
 M_CTN_FORCED = 17
-N_META = 18
+M_FIT_POS = 18       # dirty[M_DIRTY_POS:M_FIT_POS] already refitted (process_dirty, phase A)
+N_META = 19
 
 # int params
 I_MAX_LAYER = 0
@@ -532,12 +533,52 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
             _mark_dirty(n_flags, meta, dirty, ch)
 
 
+_FIT_BLOCK = 16
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fit_dirty(S, C, dirty, lo, hi, fp):
+    """Phase A of `process_dirty`: rigorous fit (eqs. (11), (13)) of every live, unsplit dirty node
+    in dirty[lo:hi] with at least 3 points, in parallel blocks (each node writes only its own plane
+    statistics; each block has its own gather buffers). Decisions stay serial (phase B)."""
+    n_state = S[3]
+    n_stored = S[5]
+    p_center = S[12]
+    p_A = S[13]
+    p_evals = S[14]
+    p_evecs = S[15]
+    p_cov = S[16]
+    p_eigvar = S[17]
+    n_flags = S[18]
+    n_max_buf = 0
+    for t in range(lo, hi):
+        if n_stored[dirty[t]] > n_max_buf:
+            n_max_buf = n_stored[dirty[t]]
+    m = hi - lo
+    for blk in prange((m + _FIT_BLOCK - 1) // _FIT_BLOCK):
+        buf_p = np.empty((max(n_max_buf, 1), 3))
+        buf_c = np.empty((max(n_max_buf, 1), 3, 3))
+        for t in range(lo + blk * _FIT_BLOCK, min(hi, lo + (blk + 1) * _FIT_BLOCK)):
+            node = dirty[t]
+            if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT:
+                continue
+            n = _gather(S, C, node, buf_p, buf_c)
+            if n < 3:
+                continue
+            # eqs. (11), (13); eigenvector signs kept continuous with the previous fit
+            plane_apply_rigorous_nb(buf_p[:n], buf_c[:n], p_center[node], p_A[node], p_evals[node],
+                                    p_evecs[node], p_cov[node], p_eigvar[node])
+
+
 @njit(cache=True, nogil=True)
 def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps,
                   buf_p, buf_c, node_margin, chunk_margin):
     """Rigorous recompute of every dirty voxel (eqs. (11), (13)); returns True when the list is empty.
 
-    Returns False (resumable) when the free capacity falls below the margin needed by one split.
+    The fits of the pending entries run first (in parallel, `_fit_dirty`); the planarity decisions,
+    splits (which append the children to the list) and freezing then run in list order, exactly
+    as a one-by-one loop would. Returns False (resumable) when the free capacity falls below the
+    margin needed by one split.
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
      n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
@@ -546,7 +587,13 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
     max_layer = ip[I_MAX_LAYER]
     n_max = ip[I_N_MAX]
     planar_thr = fp[P_PLANAR]
+    if meta[M_FIT_POS] < meta[M_DIRTY_POS]:
+        meta[M_FIT_POS] = meta[M_DIRTY_POS]
     while meta[M_DIRTY_POS] < meta[M_DIRTY_N]:
+        if meta[M_FIT_POS] < meta[M_DIRTY_N]:
+            # splits below appended children after the last fitted entry: fit those now
+            _fit_dirty(S, C, dirty, meta[M_FIT_POS], meta[M_DIRTY_N], fp)
+            meta[M_FIT_POS] = meta[M_DIRTY_N]
         free_n = meta[M_NODE_FREE] + NC - meta[M_NODE_HWM]
         free_c = meta[M_CHUNK_FREE] + CC - meta[M_CHUNK_HWM]
         if free_n < node_margin or free_c < chunk_margin:
@@ -556,12 +603,8 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
         n_flags[node, F_DIRTY] = 0
         if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT:
             continue
-        n = _gather(S, C, node, buf_p, buf_c)
-        if n < 3:
+        if n_stored[node] < 3:
             continue
-        # eqs. (11), (13); eigenvector signs kept continuous with the previous fit
-        plane_apply_rigorous_nb(buf_p[:n], buf_c[:n], p_center[node], p_A[node], p_evals[node],
-                                p_evecs[node], p_cov[node], p_eigvar[node])
         meta[M_RIGOROUS] += 1
         n_flags[node, F_FITTED] = 1
         n_lufa[node] = 0
@@ -582,6 +625,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
             _release_points(S, C, meta, free_chunks, node)
     meta[M_DIRTY_POS] = 0
     meta[M_DIRTY_N] = 0
+    meta[M_FIT_POS] = 0
     return True
 
 
