@@ -27,13 +27,10 @@ Differences from the reference, on purpose:
 """
 import logging
 import math
-import os
 
-# The parallel kernels below run on numba's OpenMP pool. libgomp's default spin-waiting makes a
-# 2-thread region several times slower than serial when the cores are shared with other busy
-# processes; passive waiting keeps it no slower than serial there and ~2x faster on idle cores.
-# Read by libgomp when numba first launches a parallel region; an explicit setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# The parallel kernels below run on numba's OpenMP pool with passive waiting (set in loglio2_ros/__init__.py):
+# libgomp's default spin-waiting makes a 2-thread region several times slower than serial when the cores are
+# shared with other busy processes; passive waiting keeps it no slower than serial there, ~2x faster when idle.
 
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402

@@ -25,9 +25,6 @@ Angles are sign-insensitive (|cos|): normals from Ring FALS face the sensor, vox
 either sign. Rows of ``plane_normals`` / ``point_normals`` holding NaN mean "no normal" for that point.
 """
 import logging
-import os
-
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see core/ring_fals.py
 
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402

@@ -19,8 +19,6 @@ import glob
 import logging
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see core/ring_fals.py
-
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
