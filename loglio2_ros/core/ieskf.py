@@ -298,7 +298,13 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     so the state follows the prediction there and P keeps its prior variance instead of trusting a weak,
     easily biased constraint (a tunnel's axis). info['n_suppressed'] counts them (last iteration). Measured on
     the simulated 30 s hdl32 tunnel (seed 1): ATE 31.3 m with 0, 3.4 m with 1e-2; street/indoor/campus
-    unchanged (nothing suppressed there). suppress_ratio=0 gives the plain IKFoM update. suppress_align < 1
+    unchanged (nothing suppressed there). With suppress_align >= 1 the update is also a Schmidt ("consider")
+    update: the error-state components only reachable through the weak directions (`_frozen_basis`: p, v
+    along a weak world axis a and b_a along R^T a; theta, b_g along a weak rotation axis) get no gain,
+    K' = (I - N N^T) K, so they stay exactly at the prediction even through P's cross-covariances, and the
+    covariance is the Joseph form of that gain, P_J - X + N N^T X N N^T with X = K H P_J (info['n_frozen']).
+    Measured (hdl32, seed 0): 15 identical static tunnel scans drift 9 mm instead of 0.45 m; tunnel 30 s ATE
+    2.5 m instead of 5.8 m. suppress_ratio=0 gives the plain IKFoM update. suppress_align < 1
     keeps, along the weak directions, the information of rows aligned with them (`_suppress_weak_directions`;
     info['n_aligned']).
 
