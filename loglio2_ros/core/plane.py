@@ -161,10 +161,16 @@ def plane_flip_normal_nb(evecs, cov6):
 # ---------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
 def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
-    """Accumulate eq. (11) and eq. (13) for the given decomposition into cov6, eigvar (overwritten)."""
+    """Accumulate eq. (11) and eq. (13) for the given decomposition into cov6, eigvar (overwritten).
+
+    Allocation-free: every accumulator and per-point temporary is a scalar (kept in registers), in the
+    same order of floating-point operations as the array form it replaced (bit-identical)."""
     n = points.shape[0]
     nf = float(n)
-    U = evecs
+    U00, U01, U02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
+    U10, U11, U12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
+    U20, U21, U22 = evecs[2, 0], evecs[2, 1], evecs[2, 2]
+    q0, q1, q2 = center[0], center[1], center[2]
     l1, l2, l3 = evals[0], evals[1], evals[2]
     ig2 = _inv_gap(l1, l2, l3) / nf
     ig3 = _inv_gap(l1, l3, l3) / nf
@@ -172,52 +178,122 @@ def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
     M22 = 0.0
     M23 = 0.0
     M33 = 0.0
-    N2 = np.zeros(3)  # sum_i g_2^T Sigma_i  (world row)
-    N3 = np.zeros(3)
-    Sq = np.zeros((3, 3))
-    ev = np.zeros(3)
-    H = np.empty((3, 3))
-    G = np.empty((3, 3))
+    N20 = N21 = N22 = 0.0  # sum_i g_2^T Sigma_i  (world row)
+    N30 = N31 = N32 = 0.0
+    S00 = S01 = S02 = S10 = S11 = S12 = S20 = S21 = S22 = 0.0  # sum_i Sigma_i
+    ev0 = ev1 = ev2 = 0.0
     for i in range(n):
-        d0 = points[i, 0] - center[0]
-        d1 = points[i, 1] - center[1]
-        d2 = points[i, 2] - center[2]
-        c1 = d0 * U[0, 0] + d1 * U[1, 0] + d2 * U[2, 0]
-        c2 = d0 * U[0, 1] + d1 * U[1, 1] + d2 * U[2, 1]
-        c3 = d0 * U[0, 2] + d1 * U[1, 2] + d2 * U[2, 2]
-        S = covs[i]
-        # H = U^T S (rows u_j^T S), G = U^T S U
-        for j in range(3):
-            for b in range(3):
-                H[j, b] = U[0, j] * S[0, b] + U[1, j] * S[1, b] + U[2, j] * S[2, b]
-        for j in range(3):
-            for b in range(j, 3):
-                G[j, b] = H[j, 0] * U[0, b] + H[j, 1] * U[1, b] + H[j, 2] * U[2, b]
+        d0 = points[i, 0] - q0
+        d1 = points[i, 1] - q1
+        d2 = points[i, 2] - q2
+        c1 = d0 * U00 + d1 * U10 + d2 * U20
+        c2 = d0 * U01 + d1 * U11 + d2 * U21
+        c3 = d0 * U02 + d1 * U12 + d2 * U22
+        s00, s01, s02 = covs[i, 0, 0], covs[i, 0, 1], covs[i, 0, 2]
+        s10, s11, s12 = covs[i, 1, 0], covs[i, 1, 1], covs[i, 1, 2]
+        s20, s21, s22 = covs[i, 2, 0], covs[i, 2, 1], covs[i, 2, 2]
+        # H = U^T S (rows u_j^T S), G = U^T S U (upper triangle)
+        H00 = U00 * s00 + U10 * s10 + U20 * s20
+        H01 = U00 * s01 + U10 * s11 + U20 * s21
+        H02 = U00 * s02 + U10 * s12 + U20 * s22
+        H10 = U01 * s00 + U11 * s10 + U21 * s20
+        H11 = U01 * s01 + U11 * s11 + U21 * s21
+        H12 = U01 * s02 + U11 * s12 + U21 * s22
+        H20 = U02 * s00 + U12 * s10 + U22 * s20
+        H21 = U02 * s01 + U12 * s11 + U22 * s21
+        H22 = U02 * s02 + U12 * s12 + U22 * s22
+        G00 = H00 * U00 + H01 * U10 + H02 * U20
+        G01 = H00 * U01 + H01 * U11 + H02 * U21
+        G02 = H00 * U02 + H01 * U12 + H02 * U22
+        G11 = H10 * U01 + H11 * U11 + H12 * U21
+        G12 = H10 * U02 + H11 * U12 + H12 * U22
+        G22 = H20 * U02 + H21 * U12 + H22 * U22
         # eq. (11): d lambda_j / d p_i = (2/n) c_j u_j^T
-        ev[0] += c1 * c1 * G[0, 0]
-        ev[1] += c2 * c2 * G[1, 1]
-        ev[2] += c3 * c3 * G[2, 2]
+        ev0 += c1 * c1 * G00
+        ev1 += c2 * c2 * G11
+        ev2 += c3 * c3 * G22
         # eq. (13): d n / d p_i = sum_m u_m g_m^T, g_m = (c1 u_m + c_m u1) / (n (lambda_1 - lambda_m))
         # g_m^T S g_l = [c1^2 G_ml + c1 c_l G_m1 + c_m c1 G_1l + c_m c_l G_11] / (n^2 gap_m gap_l)
-        M22 += (c1 * c1 * G[1, 1] + 2.0 * c1 * c2 * G[0, 1] + c2 * c2 * G[0, 0]) * ig2 * ig2
-        M33 += (c1 * c1 * G[2, 2] + 2.0 * c1 * c3 * G[0, 2] + c3 * c3 * G[0, 0]) * ig3 * ig3
-        M23 += (c1 * c1 * G[1, 2] + c1 * c3 * G[0, 1] + c2 * c1 * G[0, 2] + c2 * c3 * G[0, 0]) * ig2 * ig3
-        for b in range(3):
-            N2[b] += (c1 * H[1, b] + c2 * H[0, b]) * ig2
-            N3[b] += (c1 * H[2, b] + c3 * H[0, b]) * ig3
-            for a in range(3):
-                Sq[a, b] += S[a, b]
+        M22 += (c1 * c1 * G11 + 2.0 * c1 * c2 * G01 + c2 * c2 * G00) * ig2 * ig2
+        M33 += (c1 * c1 * G22 + 2.0 * c1 * c3 * G02 + c3 * c3 * G00) * ig3 * ig3
+        M23 += (c1 * c1 * G12 + c1 * c3 * G01 + c2 * c1 * G02 + c2 * c3 * G00) * ig2 * ig3
+        N20 += (c1 * H10 + c2 * H00) * ig2
+        N21 += (c1 * H11 + c2 * H01) * ig2
+        N22 += (c1 * H12 + c2 * H02) * ig2
+        N30 += (c1 * H20 + c3 * H00) * ig3
+        N31 += (c1 * H21 + c3 * H01) * ig3
+        N32 += (c1 * H22 + c3 * H02) * ig3
+        S00 += s00
+        S01 += s01
+        S02 += s02
+        S10 += s10
+        S11 += s11
+        S12 += s12
+        S20 += s20
+        S21 += s21
+        S22 += s22
     f = 4.0 / (nf * nf)
-    eigvar[0] = f * ev[0]
-    eigvar[1] = f * ev[1]
-    eigvar[2] = f * ev[2]
+    eigvar[0] = f * ev0
+    eigvar[1] = f * ev1
+    eigvar[2] = f * ev2
+    N2 = (N20, N21, N22)
+    N3 = (N30, N31, N32)
+    Sq = ((S00, S01, S02), (S10, S11, S12), (S20, S21, S22))
     for a in range(3):
         for b in range(3):
-            u2a, u3a, u2b, u3b = U[a, 1], U[a, 2], U[b, 1], U[b, 2]
+            u2a, u3a, u2b, u3b = evecs[a, 1], evecs[a, 2], evecs[b, 1], evecs[b, 2]
             cov6[a, b] = M22 * u2a * u2b + M23 * (u2a * u3b + u3a * u2b) + M33 * u3a * u3b  # Sigma_nn
             cov6[a, 3 + b] = (u2a * N2[b] + u3a * N3[b]) / nf  # Sigma_nq = sum_i J_i S_i / n
             cov6[3 + b, a] = cov6[a, 3 + b]
-            cov6[3 + a, 3 + b] = Sq[a, b] / (nf * nf)  # Sigma_qq
+            cov6[3 + a, 3 + b] = Sq[a][b] / (nf * nf)  # Sigma_qq
+
+
+@njit(cache=True, nogil=True)
+def _center_scatter_nb(points, center, A):
+    """Centre and normalised covariance A = (1/n) sum (p - q)(p - q)^T (eq. (1)) into center, A."""
+    n = points.shape[0]
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(n):
+        s0 += points[i, 0]
+        s1 += points[i, 1]
+        s2 += points[i, 2]
+    q0 = s0 / n
+    q1 = s1 / n
+    q2 = s2 / n
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for i in range(n):
+        d0 = points[i, 0] - q0
+        d1 = points[i, 1] - q1
+        d2 = points[i, 2] - q2
+        a00 += d0 * d0
+        a01 += d0 * d1
+        a02 += d0 * d2
+        a11 += d1 * d1
+        a12 += d1 * d2
+        a22 += d2 * d2
+    center[0] = q0
+    center[1] = q1
+    center[2] = q2
+    A[0, 0] = a00 / n
+    A[0, 1] = a01 / n
+    A[0, 2] = a02 / n
+    A[1, 0] = a01 / n
+    A[1, 1] = a11 / n
+    A[1, 2] = a12 / n
+    A[2, 0] = a02 / n
+    A[2, 1] = a12 / n
+    A[2, 2] = a22 / n
+
+
+@njit(cache=True, nogil=True)
+def _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
+    """Rigorous statistics written into the given arrays; evecs must be all zero on entry (the eigen-solver
+    then starts from the identity, signs as returned by it)."""
+    _center_scatter_nb(points, center, A)
+    plane_eigen_nb(A, evals, evecs)
+    _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar)
 
 
 @njit(cache=True, nogil=True)
@@ -227,55 +303,38 @@ def plane_rigorous_nb(points, covs):
     centre and normalised covariance A = (1/n) sum (p - q)(p - q)^T (eq. (1)), eigen-decomposition,
     eq. (11) for the eigenvalue variances and eq. (13) (BALM / VoxelMap) for the 6x6 covariance.
     """
-    n = points.shape[0]
     center = np.zeros(3)
-    for i in range(n):
-        for a in range(3):
-            center[a] += points[i, a]
-    for a in range(3):
-        center[a] /= n
     A = np.zeros((3, 3))
-    for i in range(n):
-        d0 = points[i, 0] - center[0]
-        d1 = points[i, 1] - center[1]
-        d2 = points[i, 2] - center[2]
-        A[0, 0] += d0 * d0
-        A[0, 1] += d0 * d1
-        A[0, 2] += d0 * d2
-        A[1, 1] += d1 * d1
-        A[1, 2] += d1 * d2
-        A[2, 2] += d2 * d2
-    A[1, 0] = A[0, 1]
-    A[2, 0] = A[0, 2]
-    A[2, 1] = A[1, 2]
-    A /= n
     evals = np.zeros(3)
     evecs = np.zeros((3, 3))
-    plane_eigen_nb(A, evals, evecs)
     cov6 = np.zeros((6, 6))
     eigvar = np.zeros(3)
-    _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar)
+    _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
     return center, A, evals, evecs, cov6, eigvar
 
 
 @njit(cache=True, nogil=True)
 def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
     """Rigorous recompute into a plane state in place, keeping the eigenvector signs continuous with the
-    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh)."""
-    c, a_, w, V, C6, ev = plane_rigorous_nb(points, covs)
-    prev = evecs.copy()
-    center[:] = c
-    A[:, :] = a_
-    evals[:] = w
-    evecs[:, :] = V
-    cov6[:, :] = C6
-    eigvar[:] = ev
-    if np.any(prev != 0.0):
-        for j in range(1, 3):
-            if V[0, j] * prev[0, j] + V[1, j] * prev[1, j] + V[2, j] * prev[2, j] < 0.0:
-                for a in range(3):
-                    evecs[a, j] = -evecs[a, j]
-        if V[0, 0] * prev[0, 0] + V[1, 0] * prev[1, 0] + V[2, 0] * prev[2, 0] < 0.0:
+    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh). Writes straight
+    into the state (no temporaries besides the previous eigenvectors, held in scalars)."""
+    p00, p01, p02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
+    p10, p11, p12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
+    p20, p21, p22 = evecs[2, 0], evecs[2, 1], evecs[2, 2]
+    had_prev = (p00 != 0.0 or p01 != 0.0 or p02 != 0.0 or p10 != 0.0 or p11 != 0.0 or p12 != 0.0
+                or p20 != 0.0 or p21 != 0.0 or p22 != 0.0)
+    for a in range(3):
+        for b in range(3):
+            evecs[a, b] = 0.0
+    _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
+    if had_prev:
+        if evecs[0, 1] * p01 + evecs[1, 1] * p11 + evecs[2, 1] * p21 < 0.0:
+            for a in range(3):
+                evecs[a, 1] = -evecs[a, 1]
+        if evecs[0, 2] * p02 + evecs[1, 2] * p12 + evecs[2, 2] * p22 < 0.0:
+            for a in range(3):
+                evecs[a, 2] = -evecs[a, 2]
+        if evecs[0, 0] * p00 + evecs[1, 0] * p10 + evecs[2, 0] * p20 < 0.0:
             plane_flip_normal_nb(evecs, cov6)
 
 
