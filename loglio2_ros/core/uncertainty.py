@@ -27,14 +27,17 @@ either sign. Rows of ``plane_normals`` / ``point_normals`` holding NaN mean "no 
 import logging
 
 import numpy as np  # noqa: E402
-from numba import njit, prange  # noqa: E402
+from numba import njit  # noqa: E402
 
 from .so3 import skew
 
 log = logging.getLogger(__name__)
 
 COS_INCIDENT_MIN = np.cos(np.deg2rad(75.0))  # the reference's incident_cos_min (alpha clamped at 75 deg)
-_BLOCK = 256  # points per parallel block (each block has its own scratch; rows are independent)
+# Points per block (each block has its own scratch; rows are independent). The two per-point kernels run
+# serially: parallel=True measured 0.23 vs 0.27 ms (point_covariance) and 0.41 vs 0.40 ms (world_covariance)
+# for a 5.7k-point scan on 2 cores, while costing about 3 s more of cold JIT compile (issue 8).
+_BLOCK = 256
 
 
 @njit(cache=True, nogil=True)
@@ -72,7 +75,7 @@ def surface_covariance_nb(ray, d, sigma_omega, plane_normal, point_normal, rough
                 out[a, a] += s_o
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _point_covariance_nb(points, sigma_d, sigma_omega, plane_normals, point_normals, roughness_eta,
                          incident_scale, incident_max):
     n = points.shape[0]
@@ -81,7 +84,7 @@ def _point_covariance_nb(points, sigma_d, sigma_omega, plane_normals, point_norm
     has_pn = point_normals.shape[0] > 0
     sd2 = sigma_d * sigma_d
     sw2 = sigma_omega * sigma_omega
-    for blk in prange((n + _BLOCK - 1) // _BLOCK):
+    for blk in range((n + _BLOCK - 1) // _BLOCK):
         nan3 = np.full(3, np.nan)
         ray = np.empty(3)
         for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
@@ -202,7 +205,7 @@ def _skew_into(v, K):
     K[2, 2] = 0.0
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_pos_LI, bug):
     # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
@@ -213,7 +216,7 @@ def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_
     P_rot_w = R @ P_rot @ R.T
     base = R @ P_pos_LI @ R.T + P_pos
     has_ext = np.any(P_rot_LI != 0.0)
-    for blk in prange((n + _BLOCK - 1) // _BLOCK):
+    for blk in range((n + _BLOCK - 1) // _BLOCK):
         K = np.empty((3, 3))
         S = np.empty((3, 3))
         pl = np.empty(3)
