@@ -268,28 +268,34 @@ def step_jacobians(R, bg, ba, wm, am, dt):
     F = np.eye(18)
     G = np.zeros((18, 12))
     h2 = 0.5 * dt * dt
-    # rotation
-    F[3:6, 3:6] = so3.exp(-w * dt)
-    F[3:6, 9:12] = -Jr * dt
-    # position
-    F[0:3, 6:9] = np.eye(3) * dt
-    F[0:3, 3:6] = d_th * h2
-    F[0:3, 9:12] = d_bg * h2
-    F[0:3, 12:15] = -Rh * h2
-    F[0:3, 15:18] = np.eye(3) * h2
-    # velocity
-    F[6:9, 3:6] = d_th * dt
-    F[6:9, 9:12] = d_bg * dt
-    F[6:9, 12:15] = -Rh * dt
-    F[6:9, 15:18] = np.eye(3) * dt
-    # noise: n_g like b_g, n_a like b_a, bias random walks
-    G[3:6, 0:3] = -Jr * dt
-    G[0:3, 0:3] = d_bg * h2
-    G[6:9, 0:3] = d_bg * dt
-    G[0:3, 3:6] = -Rh * h2
-    G[6:9, 3:6] = -Rh * dt
-    G[9:12, 6:9] = np.eye(3) * dt
-    G[12:15, 9:12] = np.eye(3) * dt
+    Er = so3.exp(-w * dt)
+    # element by element, the same values as the block expressions F[3:6, 9:12] = -Jr * dt etc. (one loop
+    # instead of one inlined slice assignment per block: a shorter JIT compile)
+    for i in range(3):
+        for j in range(3):
+            e = 1.0 if i == j else 0.0
+            # rotation
+            F[3 + i, 3 + j] = Er[i, j]
+            F[3 + i, 9 + j] = -Jr[i, j] * dt
+            # position
+            F[0 + i, 6 + j] = e * dt
+            F[0 + i, 3 + j] = d_th[i, j] * h2
+            F[0 + i, 9 + j] = d_bg[i, j] * h2
+            F[0 + i, 12 + j] = -Rh[i, j] * h2
+            F[0 + i, 15 + j] = e * h2
+            # velocity
+            F[6 + i, 3 + j] = d_th[i, j] * dt
+            F[6 + i, 9 + j] = d_bg[i, j] * dt
+            F[6 + i, 12 + j] = -Rh[i, j] * dt
+            F[6 + i, 15 + j] = e * dt
+            # noise: n_g like b_g, n_a like b_a, bias random walks
+            G[3 + i, 0 + j] = -Jr[i, j] * dt
+            G[0 + i, 0 + j] = d_bg[i, j] * h2
+            G[6 + i, 0 + j] = d_bg[i, j] * dt
+            G[0 + i, 3 + j] = -Rh[i, j] * h2
+            G[6 + i, 3 + j] = -Rh[i, j] * dt
+            G[9 + i, 6 + j] = e * dt
+            G[12 + i, 9 + j] = e * dt
     return F, G
 
 
@@ -304,12 +310,16 @@ def _propagate_nb(R, p, v, bg, ba, g, P, dts, ws, accs, qscale, qdiag):
     Rs[0] = R
     ps[0] = p
     vs[0] = v
+    GQ = np.empty((18, 12))
     for k in range(n):
         F, G = step_jacobians(R, bg, ba, ws[k], accs[k], dts[k])
         R, p, v, aw, om = imu_step(R, p, v, bg, ba, g, ws[k], accs[k], dts[k])
         aws[k] = aw
         oms[k] = om
-        GQ = G * (qdiag * qscale[k])  # scales column j by Q_jj
+        for j in range(12):  # GQ = G * (qdiag * qscale[k]): scales column j by Q_jj
+            qj = qdiag[j] * qscale[k]
+            for i in range(18):
+                GQ[i, j] = G[i, j] * qj
         P = F @ P @ F.T + GQ @ G.T
         Rs[k + 1] = R
         ps[k + 1] = p
@@ -317,7 +327,11 @@ def _propagate_nb(R, p, v, bg, ba, g, P, dts, ws, accs, qscale, qdiag):
     if n > 0:
         aws[n] = aws[n - 1]
         oms[n] = oms[n - 1]
-    return Rs, ps, vs, aws, oms, 0.5 * (P + P.T)
+    Ps = np.empty((18, 18))
+    for i in range(18):  # 0.5 (P + P^T)
+        for j in range(18):
+            Ps[i, j] = 0.5 * (P[i, j] + P[j, i])
+    return Rs, ps, vs, aws, oms, Ps
 
 
 @dataclass
