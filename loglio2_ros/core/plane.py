@@ -96,12 +96,18 @@ def plane_eigen_nb(A, evals, evecs):
     Jacobi sweeps warm-started from the evecs passed in (orthonormal, or all zero for a first fit), so a
     LUFA step costs one or two sweeps; each column's sign is kept continuous with the previous evecs
     (u_j^k . u_j^{k-1} >= 0)."""
+    _eigen_ws_nb(A, evals, evecs, np.empty((4, 3, 3)))
+
+
+@njit(cache=True, nogil=True)
+def _eigen_ws_nb(A, evals, evecs, ws):
+    """`plane_eigen_nb` with caller-provided scratch ws (4, 3, 3) (no allocation)."""
     prev_set = False
     for a in range(3):
         for b in range(3):
             if evecs[a, b] != 0.0:
                 prev_set = True
-    U0 = np.empty((3, 3))
+    U0 = ws[0]
     if prev_set:
         for a in range(3):
             for b in range(3):
@@ -111,15 +117,15 @@ def plane_eigen_nb(A, evals, evecs):
             for b in range(3):
                 U0[a, b] = 1.0 if a == b else 0.0
     # B = U0^T A U0
-    T = np.empty((3, 3))
-    B = np.empty((3, 3))
+    T = ws[1]
+    B = ws[2]
     for a in range(3):
         for b in range(3):
             T[a, b] = A[a, 0] * U0[0, b] + A[a, 1] * U0[1, b] + A[a, 2] * U0[2, b]
     for a in range(3):
         for b in range(3):
             B[a, b] = U0[0, a] * T[0, b] + U0[1, a] * T[1, b] + U0[2, a] * T[2, b]
-    V = np.empty((3, 3))
+    V = ws[3]
     for a in range(3):
         for b in range(3):
             V[a, b] = 1.0 if a == b else 0.0
@@ -160,12 +166,13 @@ def plane_flip_normal_nb(evecs, cov6):
 # rigorous form, eqs. (11) and (13): O(n)
 # ---------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
-    """Accumulate eq. (11) and eq. (13) for the given decomposition into cov6, eigvar (overwritten).
+def _rigorous_from_center_nb(points, covs, idx, n, center, evals, evecs, cov6, eigvar):
+    """Accumulate eq. (11) and eq. (13) over the points points[idx[:n]] (covariances covs[idx[:n]]) for the
+    given decomposition into cov6, eigvar (overwritten). The index list lets the voxel map fit straight from
+    its point pool, without copying the points out.
 
     Allocation-free: every accumulator and per-point temporary is a scalar (kept in registers), in the
     same order of floating-point operations as the array form it replaced (bit-identical)."""
-    n = points.shape[0]
     nf = float(n)
     U00, U01, U02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
     U10, U11, U12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
@@ -182,7 +189,8 @@ def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
     N30 = N31 = N32 = 0.0
     S00 = S01 = S02 = S10 = S11 = S12 = S20 = S21 = S22 = 0.0  # sum_i Sigma_i
     ev0 = ev1 = ev2 = 0.0
-    for i in range(n):
+    for t in range(n):
+        i = idx[t]
         d0 = points[i, 0] - q0
         d1 = points[i, 1] - q1
         d2 = points[i, 2] - q2
@@ -249,13 +257,13 @@ def _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar):
 
 
 @njit(cache=True, nogil=True)
-def _center_scatter_nb(points, center, A):
-    """Centre and normalised covariance A = (1/n) sum (p - q)(p - q)^T (eq. (1)) into center, A."""
-    n = points.shape[0]
+def _center_scatter_nb(points, idx, n, center, A):
+    """Centre and normalised covariance A = (1/n) sum (p - q)(p - q)^T (eq. (1)) of points[idx[:n]]."""
     s0 = 0.0
     s1 = 0.0
     s2 = 0.0
-    for i in range(n):
+    for t in range(n):
+        i = idx[t]
         s0 += points[i, 0]
         s1 += points[i, 1]
         s2 += points[i, 2]
@@ -263,7 +271,8 @@ def _center_scatter_nb(points, center, A):
     q1 = s1 / n
     q2 = s2 / n
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for i in range(n):
+    for t in range(n):
+        i = idx[t]
         d0 = points[i, 0] - q0
         d1 = points[i, 1] - q1
         d2 = points[i, 2] - q2
@@ -288,12 +297,12 @@ def _center_scatter_nb(points, center, A):
 
 
 @njit(cache=True, nogil=True)
-def _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
-    """Rigorous statistics written into the given arrays; evecs must be all zero on entry (the eigen-solver
-    then starts from the identity, signs as returned by it)."""
-    _center_scatter_nb(points, center, A)
+def _rigorous_into_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar):
+    """Rigorous statistics of points[idx[:n]] written into the given arrays; evecs must be all zero on entry
+    (the eigen-solver then starts from the identity, signs as returned by it)."""
+    _center_scatter_nb(points, idx, n, center, A)
     plane_eigen_nb(A, evals, evecs)
-    _rigorous_from_center_nb(points, covs, center, evals, evecs, cov6, eigvar)
+    _rigorous_from_center_nb(points, covs, idx, n, center, evals, evecs, cov6, eigvar)
 
 
 @njit(cache=True, nogil=True)
@@ -309,15 +318,23 @@ def plane_rigorous_nb(points, covs):
     evecs = np.zeros((3, 3))
     cov6 = np.zeros((6, 6))
     eigvar = np.zeros(3)
-    _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
+    n = points.shape[0]
+    _rigorous_into_nb(points, covs, np.arange(n), n, center, A, evals, evecs, cov6, eigvar)
     return center, A, evals, evecs, cov6, eigvar
 
 
 @njit(cache=True, nogil=True)
 def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
     """Rigorous recompute into a plane state in place, keeping the eigenvector signs continuous with the
-    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh). Writes straight
-    into the state (no temporaries besides the previous eigenvectors, held in scalars)."""
+    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh)."""
+    n = points.shape[0]
+    plane_apply_rigorous_idx_nb(points, covs, np.arange(n), n, center, A, evals, evecs, cov6, eigvar)
+
+
+@njit(cache=True, nogil=True)
+def plane_apply_rigorous_idx_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar):
+    """`plane_apply_rigorous_nb` on the points points[idx[:n]] (rows of a point pool, in that order).
+    Writes straight into the state (no temporaries besides the previous eigenvectors, held in scalars)."""
     p00, p01, p02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
     p10, p11, p12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
     p20, p21, p22 = evecs[2, 0], evecs[2, 1], evecs[2, 2]
@@ -326,7 +343,7 @@ def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
     for a in range(3):
         for b in range(3):
             evecs[a, b] = 0.0
-    _rigorous_into_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
+    _rigorous_into_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar)
     if had_prev:
         if evecs[0, 1] * p01 + evecs[1, 1] * p11 + evecs[2, 1] * p21 < 0.0:
             for a in range(3):
@@ -360,20 +377,25 @@ def _mmt(X, Y, out):
 def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
                full_rotation, increment_terms, rot_max):
     kf = float(k)
-    ws = np.empty((12, 3, 3))  # one allocation for all 3x3 temporaries
+    ws = np.empty((18, 3, 3))  # the step's only allocation: every 3x3 / 3-vector temporary, eigen scratch
     U0, U1, R, Jn, Q, X1, X2, Snn, Snq, Sqq, T, W = (ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7],
                                                      ws[8], ws[9], ws[10], ws[11])
-    vs = np.empty((6, 3))
-    L0, d, c, c0, jl = vs[0], vs[1], vs[2], vs[3], vs[4]
+    L0, d, c, c0, jl = ws[16, 0], ws[16, 1], ws[16, 2], ws[17, 0], ws[17, 1]
     for a in range(3):
         L0[a] = evals[a]
         for b in range(3):
             U0[a, b] = evecs[a, b]
-    # Welford, eqs. (6), (8); d = p_k - m^{k-1}
+    # Welford, eqs. (6), (8); d = p_k - m^{k-1} (the arithmetic of plane_welford_nb, without its allocation)
     for a in range(3):
         d[a] = p[a] - center[a]
-    plane_welford_nb(k, center, A, p)
-    plane_eigen_nb(A, evals, evecs)  # signs continuous with U0
+    for a in range(3):
+        center[a] += d[a] / kf  # eq. (6)
+    s1 = (kf - 1.0) / kf
+    s2 = (kf - 1.0) / (kf * kf)
+    for a in range(3):
+        for b in range(3):
+            A[a, b] = s1 * A[a, b] + s2 * d[a] * d[b]  # eq. (8)
+    _eigen_ws_nb(A, evals, evecs, ws[12:16])  # signs continuous with U0
     for a in range(3):
         for b in range(3):
             U1[a, b] = evecs[a, b]

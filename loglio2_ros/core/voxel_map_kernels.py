@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 from loglio2_ros.core import plane as _plane
-from loglio2_ros.core.plane import plane_apply_rigorous_nb, plane_flip_normal_nb, plane_lufa_step_nb
+from loglio2_ros.core.plane import plane_apply_rigorous_idx_nb, plane_flip_normal_nb, plane_lufa_step_nb
 
 log = logging.getLogger(__name__)
 
@@ -483,6 +483,25 @@ def _gather(S, C, node, buf_p, buf_c):
 
 
 @njit(cache=True, nogil=True)
+def _gather_slots(S, C, node, buf_i):
+    """Pool slots of a node's stored points, in storage order, into buf_i; returns their number."""
+    n_stored = S[5]
+    n_head = S[6]
+    c_next = C[0]
+    n = n_stored[node]
+    c = n_head[node]
+    j = 0
+    while c >= 0 and j < n:
+        base = c * CHUNK
+        m = min(CHUNK, n - j)
+        for s in range(m):
+            buf_i[j] = base + s
+            j += 1
+        c = c_next[c]
+    return j
+
+
+@njit(cache=True, nogil=True)
 def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, node):
     """Cut a non-planar voxel into its 8 children, routing every buffered point (anchors §7.11)."""
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
@@ -538,9 +557,12 @@ _FIT_BLOCK = 16
 def _fit_dirty(S, C, dirty, lo, hi, fp):
     """Phase A of `process_dirty`: rigorous fit (eqs. (11), (13)) of every live, unsplit dirty node
     in dirty[lo:hi] with at least 3 points, in parallel blocks (each node writes only its own plane
-    statistics; each block has its own gather buffers). Decisions stay serial (phase B)."""
+    statistics; each block has its own slot-index buffer: the fit reads the points straight from the
+    pool, in storage order). Decisions stay serial (phase B)."""
     n_state = S[3]
     n_stored = S[5]
+    c_pts = C[1]
+    c_cov = C[2]
     p_center = S[12]
     p_A = S[13]
     p_evals = S[14]
@@ -554,18 +576,17 @@ def _fit_dirty(S, C, dirty, lo, hi, fp):
             n_max_buf = n_stored[dirty[t]]
     m = hi - lo
     for blk in prange((m + _FIT_BLOCK - 1) // _FIT_BLOCK):
-        buf_p = np.empty((max(n_max_buf, 1), 3))
-        buf_c = np.empty((max(n_max_buf, 1), 3, 3))
+        buf_i = np.empty(max(n_max_buf, 1), dtype=np.int64)
         for t in range(lo + blk * _FIT_BLOCK, min(hi, lo + (blk + 1) * _FIT_BLOCK)):
             node = dirty[t]
             if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT:
                 continue
-            n = _gather(S, C, node, buf_p, buf_c)
+            n = _gather_slots(S, C, node, buf_i)
             if n < 3:
                 continue
             # eqs. (11), (13); eigenvector signs kept continuous with the previous fit
-            plane_apply_rigorous_nb(buf_p[:n], buf_c[:n], p_center[node], p_A[node], p_evals[node],
-                                    p_evecs[node], p_cov[node], p_eigvar[node])
+            plane_apply_rigorous_idx_nb(c_pts, c_cov, buf_i, n, p_center[node], p_A[node], p_evals[node],
+                                        p_evecs[node], p_cov[node], p_eigvar[node])
 
 
 @njit(cache=True, nogil=True)
