@@ -17,10 +17,13 @@ from typing import Deque, Dict, List, Optional
 
 import numpy as np
 
-from loglio2_ros.core import so3
+from loglio2_ros.core import ieskf, so3
+from loglio2_ros.core import preprocess as pre
 from loglio2_ros.core.config import Config
+from loglio2_ros.core.imu import ImuInitializer, process_noise, propagate, undistort
 from loglio2_ros.core.measurements import ImuSamples, Scan
-from loglio2_ros.core.uncertainty import residual_variance
+from loglio2_ros.core.uncertainty import point_covariance, residual_variance, world_covariance
+from loglio2_ros.core.voxel_map import VoxelMap
 
 log = logging.getLogger("loglio2_ros.odometry")
 
@@ -57,13 +60,7 @@ class Pipeline:
     """LiDAR-inertial odometry on arrays. See the module docstring."""
 
     def __init__(self, config: Optional[Config] = None):
-        from loglio2_ros.core import ieskf
-        from loglio2_ros.core import imu as imu_mod
-        from loglio2_ros.core.voxel_map import VoxelMap
-
         self.cfg = cfg = config or Config()
-        self._imu_mod = imu_mod
-        self._ieskf = ieskf
         self._assoc_normals = None
         self.R_LI, self.t_LI = cfg.extrinsic
         self.mode = cfg.odometry.mode
@@ -76,9 +73,8 @@ class Pipeline:
             lambda_threshold=cfg.cov_incremental.lambda_cov_threshold,
             normal_threshold=cfg.cov_incremental.normal_cov_threshold, det_range=cfg.mapping.det_range,
             mode="lufa" if self.mode == "loglio2" else "rigorous")
-        self._VoxelMap = VoxelMap
-        self.Q = np.diag(np.r_[np.full(3, cfg.noise_model.gyr_cov), np.full(3, cfg.noise_model.acc_cov),
-                               np.full(3, cfg.noise_model.b_gyr_cov), np.full(3, cfg.noise_model.b_acc_cov)])
+        nm = cfg.noise_model
+        self.Q = process_noise(nm.gyr_cov, nm.acc_cov, nm.b_gyr_cov, nm.b_acc_cov)
         self.counters: collections.Counter = collections.Counter()
         # per-stage ms of the last TIMING_WINDOW scans (bounded: a node runs for days)
         self.timings: Dict[str, Deque[float]] = {s: collections.deque(maxlen=TIMING_WINDOW) for s in STAGES}
@@ -90,14 +86,14 @@ class Pipeline:
 
     # ------------------------------------------------------------------ buffering / synchronisation
     def _reset_state(self) -> None:
-        self.voxel_map = self._VoxelMap(**self._map_args)
+        self.voxel_map = VoxelMap(**self._map_args)
         self._imu_t: Deque[float] = collections.deque()
         self._imu_g: Deque[np.ndarray] = collections.deque()
         self._imu_a: Deque[np.ndarray] = collections.deque()
         self._scans: Deque[Scan] = collections.deque()
         self._last_imu_t = -np.inf
         self._last_scan_stamp = -np.inf
-        self._initializer = self._imu_mod.ImuInitializer(min_samples=self.cfg.odometry.init_imu_samples)
+        self._initializer = ImuInitializer(min_samples=self.cfg.odometry.init_imu_samples)
         self.state = None
         self.P = None
         self._t_last = None  # time of the current state (last scan end)
@@ -247,8 +243,6 @@ class Pipeline:
 
     def process(self, scan: Scan) -> Optional[ScanResult]:
         """One scan through the whole graph (IMU must already be buffered up to the scan end)."""
-        from loglio2_ros.core import preprocess as pre
-
         cfg = self.cfg
         t0 = time.perf_counter()
         timings: Dict[str, float] = {}
@@ -298,7 +292,7 @@ class Pipeline:
 
         # --- forward propagation (FAST-LIO2 midpoint) and backward undistortion to the scan end
         t1 = time.perf_counter()
-        state, P, traj = self._imu_mod.propagate(
+        state, P, traj = propagate(
             self.state, self.P, imu, self._t_last, scan_end, self.Q, self._acc_scale,
             last_sample=self._last_sample, max_gap=cfg.odometry.imu_max_gap)
         if traj.gap_s > cfg.odometry.imu_max_gap:
@@ -308,7 +302,7 @@ class Pipeline:
         if len(imu):
             self._last_sample = (imu.t[-1], imu.gyro[-1], imu.acc[-1])
         if cfg.odometry.undistort and ps.has_time:
-            pts_l = self._imu_mod.undistort(ps.points, ps.times, scan_start, traj, self.R_LI, self.t_LI)
+            pts_l = undistort(ps.points, ps.times, scan_start, traj, self.R_LI, self.t_LI)
         else:
             pts_l = ps.points
         timings["undistort"] = (time.perf_counter() - t1) * 1e3
@@ -325,7 +319,7 @@ class Pipeline:
         # --- iterated update with re-association every iteration (eqs. 22, 23)
         t3 = time.perf_counter()
         measure = self._make_measurement(pts_ds, nrm_ds, cov_rb)
-        state, P, info = self._ieskf.iterated_update(
+        state, P, info = ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
             degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress,
             suppress_align=cfg.odometry.degeneracy_align)
@@ -341,7 +335,7 @@ class Pipeline:
             self.counters["degenerate_scans"] += 1
 
         # --- divergence guard
-        if not self._ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
+        if not ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
             self.counters["divergence_resets"] += 1
             self.reset("state diverged (velocity or bias beyond physical bounds)", finish_pending=False)
             return None
@@ -391,8 +385,6 @@ class Pipeline:
     def _lidar_covariance(self, pts_l: np.ndarray, point_normals: Optional[np.ndarray],
                           plane_normals_l: Optional[np.ndarray]) -> np.ndarray:
         """LiDAR-frame point covariance, eq. (5); surface terms only in the full model and with a plane normal."""
-        from loglio2_ros.core.uncertainty import point_covariance
-
         cfg = self.cfg
         if not self.full_model or plane_normals_l is None:
             return point_covariance(pts_l, cfg.noise_model.ranging_cov, cfg.sigma_omega_rad)
@@ -404,8 +396,6 @@ class Pipeline:
 
     def _world_cov(self, pts_l, cov_l, state, P) -> np.ndarray:
         """World covariance with pose uncertainty (anchors §2.1; LiDAR-frame lever arm)."""
-        from loglio2_ros.core.uncertainty import world_covariance
-
         return world_covariance(pts_l, cov_l, state.R, state.p, self.R_LI, self.t_LI, P[3:6, 3:6], P[0:3, 0:3])
 
     def _make_measurement(self, pts_l: np.ndarray, normals_l: np.ndarray, cov_rb: np.ndarray):
@@ -431,7 +421,7 @@ class Pipeline:
             cov_l = self._lidar_covariance(pts_l[idx], normals_l[idx], n_l)
             sigma2 = residual_variance(p_w[idx], n_w, a.center[idx], a.plane_cov[idx], cov_l, R_wl)  # eq. (23)
             sigma2 = np.maximum(sigma2, 1e-12)
-            H = self._ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
+            H = ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
             return H, -a.residual[idx], 1.0 / sigma2
 
         return measure
