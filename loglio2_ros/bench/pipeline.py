@@ -15,31 +15,80 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba.core import event as numba_event
 
 from loglio2_ros.core.config import Config
 from loglio2_ros.core.odometry import STAGES
 
 _WARMUP_SNIPPET = """
-import time, sys
+import json
 from loglio2_ros.bench.pipeline import warmup_seconds
-print(warmup_seconds())
+seconds, kernels = warmup_seconds(per_kernel=True)
+print(json.dumps({"seconds": seconds, "kernels": kernels}))
 """
 
 
-def warmup_seconds() -> float:
-    """Time to run a fresh pipeline on a tiny recording (all kernels compiled or loaded from the cache)."""
+class _CompileTimer(numba_event.Listener):
+    """Seconds of numba compilation per top-level kernel (module.qualname), callees included.
+
+    Listens to numba's "numba:compile" events; a kernel loaded from the cache raises none, so with a warm
+    cache the table is (nearly) empty. Nested compiles (callees, overloads) are charged to the outermost
+    kernel whose first call triggered them. Use as a context manager."""
+
+    def __init__(self):
+        self._stack: list = []
+        self.seconds: dict = {}
+
+    def on_start(self, event):
+        self._stack.append(time.perf_counter())
+
+    def on_end(self, event):
+        t = time.perf_counter() - self._stack.pop()
+        if not self._stack:
+            f = event.data["dispatcher"].py_func
+            key = f"{f.__module__}.{f.__qualname__}"
+            self.seconds[key] = self.seconds.get(key, 0.0) + t
+
+    def __enter__(self):
+        numba_event.register("numba:compile", self)
+        return self
+
+    def __exit__(self, *exc):
+        numba_event.unregister("numba:compile", self)
+        return False
+
+
+def warmup_seconds(per_kernel: bool = False):
+    """Time to run a fresh pipeline on a tiny recording (all kernels compiled or loaded from the cache).
+
+    per_kernel=True -> (seconds, {kernel: compile seconds}) with the compile time of each top-level kernel."""
     from loglio2_ros.replay import run_pipeline_on_recording
     from loglio2_ros.sim import generate
 
     rec = generate("street", seed=123, duration=2.6, lidar="hdl32")  # the simulator's own JIT is not counted
     cfg = Config.from_flat(rec.params)
-    t0 = time.perf_counter()
-    run_pipeline_on_recording(rec, cfg)
-    return time.perf_counter() - t0
+    timer = _CompileTimer()
+    with timer:
+        t0 = time.perf_counter()
+        run_pipeline_on_recording(rec, cfg)
+        seconds = time.perf_counter() - t0
+    return (seconds, timer.seconds) if per_kernel else seconds
+
+
+def _by_module(kernels: dict) -> dict:
+    out: dict = {}
+    for k, v in kernels.items():
+        mod = k.rsplit(".", 1)[0] if k.startswith("loglio2_ros.") else "other"
+        out[mod] = out.get(mod, 0.0) + v
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def measure_jit(cache_dir: str | None = None) -> dict:
-    """Warm-up of fresh processes: cold cache (a new NUMBA_CACHE_DIR) then warm (the same dir again)."""
+    """Warm-up of fresh processes: cold cache (a new NUMBA_CACHE_DIR) then warm (the same dir again).
+
+    Besides cold_cache_s / warm_cache_s (pipeline wall time) and the process wall times: cold_compile_s /
+    warm_compile_s (numba compile seconds per top-level kernel, largest first) and cold_by_module_s (the
+    same summed per module), so a regression in the warm-up names its kernel."""
     tmp = cache_dir or tempfile.mkdtemp(prefix="loglio2-numba-")
     env = dict(os.environ, NUMBA_CACHE_DIR=tmp)
     out = {}
@@ -51,8 +100,13 @@ def measure_jit(cache_dir: str | None = None) -> dict:
             out[label] = None
             out[label + "_error"] = r.stderr.strip().splitlines()[-1:] or ["failed"]
             continue
-        out[label] = float(r.stdout.strip().splitlines()[-1])
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        out[label] = float(res["seconds"])
         out[label.replace("_s", "_process_wall_s")] = wall
+        kernels = dict(sorted(res["kernels"].items(), key=lambda kv: -kv[1]))
+        out[label.replace("_cache_s", "_compile_s")] = kernels
+        if label == "cold_cache_s":
+            out["cold_by_module_s"] = _by_module(kernels)
     return out
 
 
@@ -99,6 +153,8 @@ def run_cli(args) -> int:
     print("JIT warm-up in fresh processes (cold, then warm numba cache) ...", flush=True)
     report["jit"] = measure_jit()
     print(f"  cold cache {report['jit'].get('cold_cache_s')} s, warm cache {report['jit'].get('warm_cache_s')} s")
+    for mod, sec in (report['jit'].get('cold_by_module_s') or {}).items():
+        print(f"    cold compile {sec:6.2f} s  {mod}")
 
     if args.bag:  # a given recording: timing of that bag only
         from loglio2_ros.replay import run_pipeline_on_bag
