@@ -38,9 +38,10 @@ def _inv_gap(l1, lm, l3):
 
 
 @njit(cache=True, nogil=True)
-def plane_welford_nb(k, center, A, p):
-    """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8). Returns Delta = p - m^{k-1}."""
-    d = p - center
+def _welford_into(k, center, A, p, d):
+    """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8); d <- Delta = p - m^{k-1}."""
+    for a in range(3):
+        d[a] = p[a] - center[a]
     kf = float(k)
     for a in range(3):
         center[a] += d[a] / kf  # eq. (6)
@@ -49,6 +50,13 @@ def plane_welford_nb(k, center, A, p):
     for a in range(3):
         for b in range(3):
             A[a, b] = s1 * A[a, b] + s2 * d[a] * d[b]  # eq. (8)
+
+
+@njit(cache=True, nogil=True)
+def plane_welford_nb(k, center, A, p):
+    """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8). Returns Delta = p - m^{k-1}."""
+    d = np.empty(3)
+    _welford_into(k, center, A, p, d)
     return d
 
 
@@ -385,16 +393,7 @@ def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_thresh
         L0[a] = evals[a]
         for b in range(3):
             U0[a, b] = evecs[a, b]
-    # Welford, eqs. (6), (8); d = p_k - m^{k-1} (the arithmetic of plane_welford_nb, without its allocation)
-    for a in range(3):
-        d[a] = p[a] - center[a]
-    for a in range(3):
-        center[a] += d[a] / kf  # eq. (6)
-    s1 = (kf - 1.0) / kf
-    s2 = (kf - 1.0) / (kf * kf)
-    for a in range(3):
-        for b in range(3):
-            A[a, b] = s1 * A[a, b] + s2 * d[a] * d[b]  # eq. (8)
+    _welford_into(k, center, A, p, d)  # eqs. (6), (8); d = p_k - m^{k-1}, into the caller's scratch
     _eigen_ws_nb(A, evals, evecs, ws[12:16])  # signs continuous with U0
     for a in range(3):
         for b in range(3):

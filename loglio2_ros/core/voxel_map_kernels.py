@@ -462,27 +462,6 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
 # update phase 2: rigorous fits, planarity decisions, splits, freezing
 
 @njit(cache=True, nogil=True)
-def _gather(S, C, node, buf_p, buf_c):
-    n_stored = S[5]
-    n_head = S[6]
-    c_next, c_pts, c_cov, c_view = C
-    n = n_stored[node]
-    c = n_head[node]
-    j = 0
-    while c >= 0 and j < n:
-        base = c * CHUNK
-        m = min(CHUNK, n - j)
-        for s in range(m):
-            for a in range(3):
-                buf_p[j, a] = c_pts[base + s, a]
-                for b in range(3):
-                    buf_c[j, a, b] = c_cov[base + s, a, b]
-            j += 1
-        c = c_next[c]
-    return j
-
-
-@njit(cache=True, nogil=True)
 def _gather_slots(S, C, node, buf_i):
     """Pool slots of a node's stored points, in storage order, into buf_i; returns their number."""
     n_stored = S[5]
