@@ -9,6 +9,7 @@ import logging
 import resource
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
@@ -271,12 +272,9 @@ def run_demo(args) -> int:
     cfg = Config.from_yaml(paths["params"], overrides={"odometry.mode": args.mode})
     pipeline, results, wall, duration = run_pipeline_on_bag(str(paths["bag"]), cfg, progress=True)
 
-    class _A:  # the replay outputs, under the demo directory
-        pass
-
-    a = _A()
-    a.gt, a.bag = str(paths["groundtruth"]), str(paths["bag"])
-    a.out_tum, a.json, a.plot = str(out / "estimate.tum"), str(out / "summary.json"), str(out / "trajectory.png")
+    a = SimpleNamespace(  # the replay outputs, under the demo directory
+        gt=str(paths["groundtruth"]), bag=str(paths["bag"]), out_tum=str(out / "estimate.tum"),
+        json=str(out / "summary.json"), plot=str(out / "trajectory.png"))
     a.title = f"simulated {args.scene}, {args.lidar}, {args.duration:.0f} s ({pipeline.mode})"
     rc = finish_run(a, pipeline, results, wall, duration)
     print(f"wrote {a.out_tum}, {a.json}, {a.plot}")
