@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from loglio2_ros.bench.lufa import relative_errors, simulate_scene
-from loglio2_ros.core.plane import (IncrementalPlane, plane_apply_rigorous_nb, plane_flip_normal_nb,
-                                    plane_lufa_step_nb, plane_rigorous_nb, plane_update_batch_nb,
+from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, IncrementalPlane, plane_apply_rigorous_moments_nb,
+                                    plane_apply_rigorous_nb, plane_flip_normal_nb, plane_lufa_step_nb,
+                                    plane_moments_add_nb, plane_rigorous_nb, plane_update_batch_nb,
                                     plane_welford_nb, rigorous_plane_covariance)
 
 
@@ -65,6 +66,31 @@ def test_rigorous_matches_finite_differences():
         rigorous_plane_covariance(P[:2], C[:2])
     with pytest.raises(ValueError):
         rigorous_plane_covariance(P, C[:-1])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rigorous_from_moments_equals_the_traversal(seed):
+    """The O(1) recompute from the five moments equals the O(n) sums of eqs. (11), (13) to rounding, for thin and
+    thick patches, 6..900 points, origins near and 20 m away, and keeps the eigenvector signs of the state."""
+    rng = np.random.default_rng(seed)
+    for n, noise in ((6, 0.03), (40, 0.001), (900, 0.03), (300, 0.3)):
+        P, C = _patch(rng, n, noise=noise)
+        origin = P.mean(0) + rng.uniform(-0.8, 0.8, 3) if n % 2 == 0 else np.zeros(3)
+        mom = np.zeros(MOM_SIZE)
+        for i in range(n):
+            x = P[i] - origin
+            plane_moments_add_nb(mom, x[0], x[1], x[2], C[i])
+        c_r, A_r, w_r, U_r, C6_r, ev_r = plane_rigorous_nb(P, C)
+        state = [np.zeros(3), np.zeros((3, 3)), np.zeros(3), -U_r, np.zeros((6, 6)), np.zeros(3)]
+        plane_apply_rigorous_moments_nb(mom, n, origin, *state, np.zeros(MOM_WS))
+        center, A, w, U, C6, ev = state
+        np.testing.assert_allclose(center, c_r, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(A, A_r, rtol=1e-9, atol=1e-12 * np.abs(A_r).max())
+        np.testing.assert_allclose(w, w_r, rtol=1e-9, atol=1e-12 * w_r[2])
+        np.testing.assert_allclose(U, -U_r, atol=1e-9)  # signs continuous with the evecs passed in
+        flip = np.diag([-1.0] * 3 + [1.0] * 3)  # the normal flipped with them: n-q blocks negated
+        np.testing.assert_allclose(C6, flip @ C6_r @ flip, rtol=1e-8, atol=1e-10 * np.abs(C6_r).max())
+        np.testing.assert_allclose(ev, ev_r, rtol=1e-8, atol=1e-12 * ev_r.max())
 
 
 def test_welford_matches_numpy():

@@ -3,6 +3,7 @@ lookup, pruning, export, and LUFA vs rigorous on identical input (paper §VI-B, 
 import numpy as np
 import pytest
 
+from loglio2_ros.core.plane import rigorous_plane_covariance
 from loglio2_ros.core.voxel_map import VoxelMap
 
 SIG_D = 0.004          # range std (m) of the test sensor model
@@ -191,6 +192,42 @@ def test_corner_splits_without_losing_points(staged):
     ax = np.abs(pl["normal"])
     assert (ax[:, 2] > 0.9999).sum() == 2 and (ax[:, 0] > 0.9999).sum() == 2
     assert np.all(pl["normal"][ax[:, 2] > 0.9999, 2] > 0) and np.all(pl["normal"][ax[:, 0] > 0.9999, 0] > 0)
+
+
+def _traversal(points, covs, normal):
+    """Independent O(n) rigorous statistics (eqs. (11), (13)) with the normal sign of the map's plane."""
+    n, q, evals, cov6, eigvar = rigorous_plane_covariance(points, covs)
+    if n @ normal < 0:
+        f = np.diag([-1.0] * 3 + [1.0] * 3)
+        cov6 = f @ cov6 @ f
+    return q, evals, cov6, eigvar
+
+
+@pytest.mark.parametrize("offset", [0.0, 3200.0])
+def test_rigorous_planes_equal_the_traversal_of_their_points(offset):
+    """The map refits from moments accumulated over batches (and routed through a split): every plane equals the
+    O(n) rigorous form over exactly the points that fell into its cube, near the origin and 3.2 km away."""
+    rng = np.random.default_rng(11)
+    sensor = np.array([3.0, 0.8, 2.0]) + offset
+    vm = VoxelMap(mode="rigorous", update_size_threshold=0)
+    seen = []
+    for k in range(6):
+        p, c = noisy(rng, corner_points(rng, 40) + offset, sensor)
+        vm.update(p, c, sensor_pos=sensor)
+        seen.append((p, c))
+    P = np.concatenate([s[0] for s in seen])
+    C = np.concatenate([s[1] for s in seen])
+    pl = vm.planes()
+    assert vm.stats()["splits"] >= 1 and pl["id"].size == 4
+    for i in range(pl["id"].size):
+        h = vm.voxel_size / 2.0 ** pl["layer"][i] / 2.0
+        inside = np.all(np.abs(P - pl["voxel_center"][i]) <= h, axis=1)
+        assert inside.sum() == pl["count"][i]
+        q, evals, cov6, eigvar = _traversal(P[inside], C[inside], pl["normal"][i])
+        np.testing.assert_allclose(pl["center"][i], q, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(pl["evals"][i], evals, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(pl["cov6"][i], cov6, rtol=1e-6, atol=1e-9 * np.abs(cov6).max())
+        np.testing.assert_allclose(pl["eigvar"][i], eigvar, rtol=1e-6, atol=1e-9 * eigvar.max())
 
 
 def plane_map(rng, sensor, n=600, extent=(0.0, 1.6), z=0.3, **kw):

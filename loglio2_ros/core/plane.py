@@ -2,7 +2,8 @@
 
 Welford centre/covariance (eqs. (6)-(8)); the rigorous BALM / VoxelMap propagation of point covariances
 to the eigenvalues (eq. (11)) and to [normal; centre] (eq. (13)); LUFA, the O(1) per-point update of
-those covariances (eqs. (12), (14)-(20)), applied once per added point with signed dot products.
+those covariances (eqs. (12), (14)-(20)), applied once per added point with signed dot products; and the same
+rigorous sums evaluated exactly from five moments of the points in O(1) (`plane_apply_rigorous_moments_nb`).
 
 State of one plane (held by the caller in arrays, so the voxel map can keep many in numba):
     count k, center (3,), A (3, 3) normalised covariance, evals (3,) ascending, evecs (3, 3) columns
@@ -340,27 +341,187 @@ def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar)
 
 
 @njit(cache=True, nogil=True)
-def plane_apply_rigorous_idx_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar):
-    """`plane_apply_rigorous_nb` on the points points[idx[:n]] (rows of a point pool, in that order).
-    Writes straight into the state (no temporaries besides the previous eigenvectors, held in scalars)."""
-    p00, p01, p02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
-    p10, p11, p12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
-    p20, p21, p22 = evecs[2, 0], evecs[2, 1], evecs[2, 2]
-    had_prev = (p00 != 0.0 or p01 != 0.0 or p02 != 0.0 or p10 != 0.0 or p11 != 0.0 or p12 != 0.0
-                or p20 != 0.0 or p21 != 0.0 or p22 != 0.0)
+def _clear_keeping(evecs, prev):
+    """prev <- evecs, evecs <- 0 (the eigen-solver then starts from the identity); True when evecs was set."""
+    had = False
     for a in range(3):
         for b in range(3):
+            prev[a, b] = evecs[a, b]
+            if evecs[a, b] != 0.0:
+                had = True
             evecs[a, b] = 0.0
+    return had
+
+
+@njit(cache=True, nogil=True)
+def _signs_continuous(evecs, cov6, prev):
+    """Flip the columns of a fresh decomposition whose sign disagrees with the previous evecs (the normal with
+    the n-q blocks of cov6)."""
+    for j in (1, 2):
+        if evecs[0, j] * prev[0, j] + evecs[1, j] * prev[1, j] + evecs[2, j] * prev[2, j] < 0.0:
+            for a in range(3):
+                evecs[a, j] = -evecs[a, j]
+    if evecs[0, 0] * prev[0, 0] + evecs[1, 0] * prev[1, 0] + evecs[2, 0] * prev[2, 0] < 0.0:
+        plane_flip_normal_nb(evecs, cov6)
+
+
+@njit(cache=True, nogil=True)
+def plane_apply_rigorous_idx_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar):
+    """`plane_apply_rigorous_nb` on the points points[idx[:n]] (rows of a point pool, in that order)."""
+    prev = np.empty((3, 3))
+    had_prev = _clear_keeping(evecs, prev)
     _rigorous_into_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar)
     if had_prev:
-        if evecs[0, 1] * p01 + evecs[1, 1] * p11 + evecs[2, 1] * p21 < 0.0:
+        _signs_continuous(evecs, cov6, prev)
+
+
+# ---------------------------------------------------------------------------------------------------
+# rigorous form from moments, eqs. (11) and (13): O(1) per added point and per recompute, exact
+# ---------------------------------------------------------------------------------------------------
+# For the current (q, U, Lambda) every term of the sums (11) and (13) is quadratic in d_i = p_i - q and linear
+# in Sigma_i (J_i of (13) is linear in d_i). The sums are therefore exact linear functions of five moments of
+# the points x_i = p_i - o about a fixed origin o (the voxel centre):
+#   sum x, sum x x^T, sum Sigma, sum x_a Sigma, sum x_a x_b Sigma
+# which a voxel accumulates in O(1) per point. The recompute then costs the same for 6 or 1000 points and
+# never reads the points; it equals the traversal of `_rigorous_from_center_nb` to rounding.
+# Layout of one moment vector (MOM_SIZE,), symmetric 3x3 as 6 pairs (00, 01, 02, 11, 12, 22):
+#   [0:3] sum x, [3:9] sum x x^T, [9:15] sum Sigma, [15 + 6a + c] sum x_a Sigma_c, [33 + 6p + c] sum (x x^T)_p Sigma_c
+MOM_SIZE = 69
+_M_X, _M_XX, _M_S, _M_XS, _M_XXS = 0, 3, 9, 15, 33
+
+
+@njit(cache=True, nogil=True)
+def _pair(a, b):
+    """Index of the symmetric pair (a, b) in (00, 01, 02, 11, 12, 22)."""
+    if a > b:
+        a, b = b, a
+    return 3 * a - (a * (a + 1)) // 2 + b
+
+
+@njit(cache=True, nogil=True)
+def plane_moments_add_nb(mom, x0, x1, x2, cov):
+    """Add the point x = p - origin with covariance cov (3, 3) to the moment vector mom (MOM_SIZE,) in place."""
+    xx = (x0 * x0, x0 * x1, x0 * x2, x1 * x1, x1 * x2, x2 * x2)
+    s = (cov[0, 0], 0.5 * (cov[0, 1] + cov[1, 0]), 0.5 * (cov[0, 2] + cov[2, 0]), cov[1, 1],
+         0.5 * (cov[1, 2] + cov[2, 1]), cov[2, 2])
+    mom[_M_X] += x0
+    mom[_M_X + 1] += x1
+    mom[_M_X + 2] += x2
+    for c in range(6):
+        mom[_M_XX + c] += xx[c]
+        mom[_M_S + c] += s[c]
+        mom[_M_XS + c] += x0 * s[c]
+        mom[_M_XS + 6 + c] += x1 * s[c]
+        mom[_M_XS + 12 + c] += x2 * s[c]
+    for p in range(6):
+        for c in range(6):
+            mom[_M_XXS + 6 * p + c] += xx[p] * s[c]
+
+
+@njit(cache=True, nogil=True)
+def _uSu(S6, U, l, m):
+    """u_l^T S u_m for the symmetric S given as 6 pairs."""
+    v = 0.0
+    for c in range(3):
+        for d in range(3):
+            v += U[c, l] * S6[_pair(c, d)] * U[d, m]
+    return v
+
+
+@njit(cache=True, nogil=True)
+def _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eigvar, ws):
+    """Rigorous statistics (eqs. (1), (11), (13)) of the n points summarised by mom, about origin; evecs must
+    be all zero on entry (as in `_rigorous_into_nb`). ws: scratch (>= 96,)."""
+    nf = float(n)
+    q0 = mom[_M_X] / nf
+    q1 = mom[_M_X + 1] / nf
+    q2 = mom[_M_X + 2] / nf
+    q = (q0, q1, q2)
+    for a in range(3):
+        center[a] = origin[a] + q[a]
+        for b in range(3):
+            A[a, b] = mom[_M_XX + _pair(a, b)] / nf - q[a] * q[b]  # eq. (1)
+    plane_eigen_nb(A, evals, evecs)
+    U = evecs
+    # centred moments: sum d_a Sigma (C1, 3 x 6) and sum d_a d_b Sigma (C2, 6 x 6), d = x - q
+    C1 = ws[0:18]
+    C2 = ws[18:54]
+    for a in range(3):
+        for c in range(6):
+            C1[6 * a + c] = mom[_M_XS + 6 * a + c] - q[a] * mom[_M_S + c]
+    for a in range(3):
+        for b in range(a, 3):
+            p = _pair(a, b)
+            for c in range(6):
+                C2[6 * p + c] = (mom[_M_XXS + 6 * p + c] - q[a] * mom[_M_XS + 6 * b + c]
+                                 - q[b] * mom[_M_XS + 6 * a + c] + q[a] * q[b] * mom[_M_S + c])
+    # point indices into the eigenbasis: P_jk = sum_i c_j c_k Sigma_i (6 pairs jk, each a symmetric Sigma sum),
+    # F_j = sum_i c_j Sigma_i, with c_j = d_i . u_j
+    P = ws[54:90]
+    for j in range(3):
+        for k in range(j, 3):
+            pj = _pair(j, k)
+            for c in range(6):
+                v = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        v += U[a, j] * U[b, k] * C2[6 * _pair(a, b) + c]
+                P[6 * pj + c] = v
+    F = ws[90:108]
+    for j in range(3):
+        for c in range(6):
+            v = 0.0
             for a in range(3):
-                evecs[a, 1] = -evecs[a, 1]
-        if evecs[0, 2] * p02 + evecs[1, 2] * p12 + evecs[2, 2] * p22 < 0.0:
-            for a in range(3):
-                evecs[a, 2] = -evecs[a, 2]
-        if evecs[0, 0] * p00 + evecs[1, 0] * p10 + evecs[2, 0] * p20 < 0.0:
-            plane_flip_normal_nb(evecs, cov6)
+                v += U[a, j] * C1[6 * a + c]
+            F[6 * j + c] = v
+    l1, l2, l3 = evals[0], evals[1], evals[2]
+    ig2 = _inv_gap(l1, l2, l3) / nf
+    ig3 = _inv_gap(l1, l3, l3) / nf
+    # E(jk; l, m) = sum_i c_j c_k u_l^T Sigma_i u_m
+    P00, P01, P02, P11, P12, P22 = P[0:6], P[6:12], P[12:18], P[18:24], P[24:30], P[30:36]
+    f = 4.0 / (nf * nf)
+    eigvar[0] = f * _uSu(P00, U, 0, 0)  # eq. (11)
+    eigvar[1] = f * _uSu(P11, U, 1, 1)
+    eigvar[2] = f * _uSu(P22, U, 2, 2)
+    # eq. (13), the same sums as `_rigorous_from_center_nb`
+    M22 = (_uSu(P00, U, 1, 1) + 2.0 * _uSu(P01, U, 0, 1) + _uSu(P11, U, 0, 0)) * ig2 * ig2
+    M33 = (_uSu(P00, U, 2, 2) + 2.0 * _uSu(P02, U, 0, 2) + _uSu(P22, U, 0, 0)) * ig3 * ig3
+    M23 = (_uSu(P00, U, 1, 2) + _uSu(P02, U, 0, 1) + _uSu(P01, U, 0, 2) + _uSu(P12, U, 0, 0)) * ig2 * ig3
+    N2 = ws[108:111]
+    N3 = ws[111:114]
+    for b in range(3):
+        h1 = 0.0  # sum_i c1 (U^T Sigma)_{1b}, etc.
+        h2 = 0.0
+        h3 = 0.0
+        h4 = 0.0
+        for c in range(3):
+            h1 += U[c, 1] * F[_pair(c, b)]
+            h2 += U[c, 0] * F[6 + _pair(c, b)]
+            h3 += U[c, 2] * F[_pair(c, b)]
+            h4 += U[c, 0] * F[12 + _pair(c, b)]
+        N2[b] = (h1 + h2) * ig2
+        N3[b] = (h3 + h4) * ig3
+    for a in range(3):
+        for b in range(3):
+            u2a, u3a, u2b, u3b = U[a, 1], U[a, 2], U[b, 1], U[b, 2]
+            cov6[a, b] = M22 * u2a * u2b + M23 * (u2a * u3b + u3a * u2b) + M33 * u3a * u3b  # Sigma_nn
+            cov6[a, 3 + b] = (u2a * N2[b] + u3a * N3[b]) / nf  # Sigma_nq
+            cov6[3 + b, a] = cov6[a, 3 + b]
+            cov6[3 + a, 3 + b] = mom[_M_S + _pair(a, b)] / (nf * nf)  # Sigma_qq
+
+
+MOM_WS = 114  # scratch length of `plane_apply_rigorous_moments_nb`
+
+
+@njit(cache=True, nogil=True)
+def plane_apply_rigorous_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eigvar, ws):
+    """Rigorous recompute (eqs. (1), (11), (13)) from the moments of the plane's n points (see MOM_SIZE) into a
+    plane state in place, eigenvector signs continuous with the evecs already there; ws scratch (MOM_WS,)."""
+    prev = np.empty((3, 3))
+    had_prev = _clear_keeping(evecs, prev)
+    _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eigvar, ws)
+    if had_prev:
+        _signs_continuous(evecs, cov6, prev)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Adaptive voxel map with plane uncertainty (paper §VI-B association, §VI-C map update with LUFA).
 
 Hash of root voxels (floor keys in metres) with an octree below each root (VoxelMap / PV-LIO),
-plane statistics per voxel from the kernels of ``core/plane.py``: rigorous (eqs. (11), (13)) below
+plane statistics per voxel from the kernels of ``core/plane.py``: rigorous (eqs. (11), (13), evaluated in O(1)
+from moments the voxel accumulates, so a refit never reads the stored points) below
 ``n_min``, after ``n_ctn`` consecutive LUFA steps, when the increment test fails and at ``n_max``;
 LUFA (eqs. (12), (15)-(20)) once per added point otherwise. Association returns, per point, the
 best plane by likelihood with the residual of eq. (22) and its variance.
@@ -40,6 +41,7 @@ _NODE_FIELDS = (
     ("eigvar", (3,), np.float64, 0.0),
     ("flags", (K.N_FLAGS,), np.uint8, 0),
     ("pending", (), np.int64, 0),
+    ("mom", (K.MOM_SIZE,), np.float64, 0.0),     # moments of the points about vcenter (plane.MOM_SIZE)
 )
 
 
@@ -128,8 +130,6 @@ class VoxelMap:
         self._alloc_nodes(max(int(initial_nodes), 16))
         self._alloc_chunks(max(int(initial_chunks), self._dirty_chunk_margin + 8))
         self._dict = Dict.empty(key_type=types.int64, value_type=types.int64)
-        self._buf_p = np.empty((self.max_points_size, 3))
-        self._buf_c = np.empty((self.max_points_size, 3, 3))
         self._views_buf = np.empty((0, 3))
         self._order_buf = np.empty(0, dtype=np.int64)
         self._no_normals = np.zeros((1, 3))
@@ -243,8 +243,8 @@ class VoxelMap:
             self._grow(self._dirty_node_margin + 1, self._dirty_chunk_margin + 1)
             done = K.process_dirty(self._S, self._chunks, self._meta, self._nodes["free_nodes"],
                                    self._free_chunks, self._nodes["dirty"], self._nodes["removed"],
-                                   self._ip, self._fp, self.layer_point_size, self._buf_p,
-                                   self._buf_c, self._dirty_node_margin, self._dirty_chunk_margin)
+                                   self._ip, self._fp, self.layer_point_size, self._dirty_node_margin,
+                                   self._dirty_chunk_margin)
             if done:
                 break
         self._n_inserted += int(p.shape[0])
@@ -302,7 +302,6 @@ class VoxelMap:
         m = self._meta
         nbytes = sum(a.nbytes for a in self._nodes.values())
         nbytes += sum(a.nbytes for a in self._chunks) + self._free_chunks.nbytes
-        nbytes += self._buf_p.nbytes + self._buf_c.nbytes
         nbytes += 48 * len(self._dict)          # typed dict entry (key, value, hash, index) estimate
         return {
             "roots": len(self._dict),

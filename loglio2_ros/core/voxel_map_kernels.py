@@ -5,8 +5,9 @@ Structure-of-arrays storage, held by `voxel_map.VoxelMap` and passed in as tuple
 - ``S`` (nodes, capacity NC): layer, voxel centre, 8 child indices, state (LEAF / PLANE / SPLIT),
   points absorbed, points stored, head/tail chunk of the point list, consecutive LUFA steps, uid,
   root key, sum of view vectors (Ring-FALS normals or unit rays to the sensor), plane statistics
-  (centre, A, eigenvalues, eigenvectors, 6x6 covariance over [n; q], eigenvalue variances) and a
-  uint8 flag matrix (alive, fitted, frozen, dirty, changed, exported).
+  (centre, A, eigenvalues, eigenvectors, 6x6 covariance over [n; q], eigenvalue variances), a
+  uint8 flag matrix (alive, fitted, frozen, dirty, changed, exported), and the moments of the node's points
+  about its voxel centre (``plane.MOM_SIZE``), from which every rigorous refit is computed in O(1).
 - ``C`` (point pool): chunk links and per-slot point, covariance and view vector, CHUNK slots a chunk.
 - ``meta`` int64 counters (high-water marks, free-stack tops, uid counter, statistics).
 - ``D`` typed Dict packed root key -> root node index.
@@ -23,7 +24,8 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 from loglio2_ros.core import plane as _plane
-from loglio2_ros.core.plane import plane_apply_rigorous_idx_nb, plane_flip_normal_nb, plane_lufa_step_nb
+from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, plane_apply_rigorous_moments_nb, plane_flip_normal_nb,
+                                    plane_lufa_step_nb, plane_moments_add_nb)
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +145,7 @@ def unpack_key(key):
 @njit(cache=True, nogil=True)
 def _alloc_node(S, meta, free_nodes, layer, cx, cy, cz):
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending, n_mom) = S
     if meta[M_NODE_FREE] > 0:
         meta[M_NODE_FREE] -= 1
         i = free_nodes[meta[M_NODE_FREE]]
@@ -173,6 +175,7 @@ def _alloc_node(S, meta, free_nodes, layer, cx, cy, cz):
     p_evecs[i, :, :] = 0.0      # all-zero evecs: first fit takes the eigen-solver's signs
     p_cov[i, :, :] = 0.0
     p_eigvar[i, :] = 0.0
+    n_mom[i, :] = 0.0
     for f in range(N_FLAGS):
         n_flags[i, f] = 0
     n_flags[i, F_ALIVE] = 1
@@ -211,8 +214,10 @@ def _release_points(S, C, meta, free_chunks, node):
 
 
 @njit(cache=True, nogil=True)
-def _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks, node, p, cov, v):
-    """Store one point (with covariance and view vector) at the end of a node's chunk list."""
+def _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta, free_chunks,
+                  node, p, cov, v):
+    """Store one point (with covariance and view vector) at the end of a node's chunk list and add it to the
+    node's moments (the rigorous fit reads those, not the stored points; these are kept for splits)."""
     s = n_stored[node]
     if n_tail[node] < 0 or s % CHUNK == 0:
         if meta[M_CHUNK_FREE] > 0:
@@ -234,6 +239,8 @@ def _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, 
         for b in range(3):
             c_cov[slot, a, b] = cov[a, b]
     n_stored[node] = s + 1
+    plane_moments_add_nb(n_mom[node], p[0] - n_center[node, 0], p[1] - n_center[node, 1], p[2] - n_center[node, 2],
+                         cov)
 
 
 @njit(cache=True, nogil=True)
@@ -348,7 +355,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
     so that the caller can grow the storage and resume.
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending, n_mom) = S
     c_next, c_pts, c_cov, c_view = C
     NC = n_layer.shape[0]
     CC = c_next.shape[0]
@@ -413,8 +420,8 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         n_count[node] += 1
         for a in range(3):
             n_view[node, a] += views[i, a]
-        _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks,
-                      node, p, covs[i], views[i])
+        _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta,
+                      free_chunks, node, p, covs[i], views[i])
         k = n_count[node]
         if n_flags[node, F_DIRTY] == 1:
             continue                          # a rigorous recompute is pending: it will include p
@@ -462,29 +469,10 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
 # update phase 2: rigorous fits, planarity decisions, splits, freezing
 
 @njit(cache=True, nogil=True)
-def _gather_slots(S, C, node, buf_i):
-    """Pool slots of a node's stored points, in storage order, into buf_i; returns their number."""
-    n_stored = S[5]
-    n_head = S[6]
-    c_next = C[0]
-    n = n_stored[node]
-    c = n_head[node]
-    j = 0
-    while c >= 0 and j < n:
-        base = c * CHUNK
-        m = min(CHUNK, n - j)
-        for s in range(m):
-            buf_i[j] = base + s
-            j += 1
-        c = c_next[c]
-    return j
-
-
-@njit(cache=True, nogil=True)
 def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, node):
     """Cut a non-planar voxel into its 8 children, routing every buffered point (anchors §7.11)."""
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending, n_mom) = S
     c_next, c_pts, c_cov, c_view = C
     vs = fp[P_VOXEL]
     n_max = ip[I_N_MAX]
@@ -517,8 +505,8 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
             n_count[ch] += 1
             for a in range(3):
                 n_view[ch, a] += c_view[slot, a]
-            _append_point(n_stored, n_head, n_tail, c_next, c_pts, c_cov, c_view, meta, free_chunks,
-                          ch, c_pts[slot], c_cov[slot], c_view[slot])
+            _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta,
+                          free_chunks, ch, c_pts[slot], c_cov[slot], c_view[slot])
             j += 1
         c = c_next[c]
     _release_points(S, C, meta, free_chunks, node)
@@ -529,19 +517,14 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
             _mark_dirty(n_flags, meta, dirty, ch)
 
 
-_FIT_BLOCK = 16
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _fit_dirty(S, C, dirty, lo, hi, fp):
-    """Phase A of `process_dirty`: rigorous fit (eqs. (11), (13)) of every live, unsplit dirty node
-    in dirty[lo:hi] with at least 3 points, in parallel blocks (each node writes only its own plane
-    statistics; each block has its own slot-index buffer: the fit reads the points straight from the
-    pool, in storage order). Decisions stay serial (phase B)."""
+@njit(cache=True, nogil=True)
+def _fit_dirty(S, dirty, lo, hi):
+    """Phase A of `process_dirty`: rigorous fit (eqs. (1), (11), (13)) of every live, unsplit dirty node in
+    dirty[lo:hi] with at least 3 points, from the node's moments (O(1) per node, no point read). Decisions
+    stay in phase B."""
+    n_center = S[1]
     n_state = S[3]
-    n_stored = S[5]
-    c_pts = C[1]
-    c_cov = C[2]
+    n_count = S[4]
     p_center = S[12]
     p_A = S[13]
     p_evals = S[14]
@@ -549,28 +532,20 @@ def _fit_dirty(S, C, dirty, lo, hi, fp):
     p_cov = S[16]
     p_eigvar = S[17]
     n_flags = S[18]
-    n_max_buf = 0
+    n_mom = S[20]
+    ws = np.empty(MOM_WS)
     for t in range(lo, hi):
-        if n_stored[dirty[t]] > n_max_buf:
-            n_max_buf = n_stored[dirty[t]]
-    m = hi - lo
-    for blk in prange((m + _FIT_BLOCK - 1) // _FIT_BLOCK):
-        buf_i = np.empty(max(n_max_buf, 1), dtype=np.int64)
-        for t in range(lo + blk * _FIT_BLOCK, min(hi, lo + (blk + 1) * _FIT_BLOCK)):
-            node = dirty[t]
-            if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT:
-                continue
-            n = _gather_slots(S, C, node, buf_i)
-            if n < 3:
-                continue
-            # eqs. (11), (13); eigenvector signs kept continuous with the previous fit
-            plane_apply_rigorous_idx_nb(c_pts, c_cov, buf_i, n, p_center[node], p_A[node], p_evals[node],
-                                        p_evecs[node], p_cov[node], p_eigvar[node])
+        node = dirty[t]
+        if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT or n_count[node] < 3:
+            continue
+        # eigenvector signs kept continuous with the previous fit
+        plane_apply_rigorous_moments_nb(n_mom[node], n_count[node], n_center[node], p_center[node], p_A[node],
+                                        p_evals[node], p_evecs[node], p_cov[node], p_eigvar[node], ws)
 
 
 @njit(cache=True, nogil=True)
 def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps,
-                  buf_p, buf_c, node_margin, chunk_margin):
+                  node_margin, chunk_margin):
     """Rigorous recompute of every dirty voxel (eqs. (11), (13)); returns True when the list is empty.
 
     The fits of the pending entries run first (in parallel, `_fit_dirty`); the planarity decisions,
@@ -579,7 +554,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
     margin needed by one split.
     """
     (n_layer, n_center, n_child, n_state, n_count, n_stored, n_head, n_tail, n_lufa, n_uid,
-     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending) = S
+     n_key, n_view, p_center, p_A, p_evals, p_evecs, p_cov, p_eigvar, n_flags, n_pending, n_mom) = S
     NC = n_layer.shape[0]
     CC = C[0].shape[0]
     max_layer = ip[I_MAX_LAYER]
@@ -590,7 +565,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
     while meta[M_DIRTY_POS] < meta[M_DIRTY_N]:
         if meta[M_FIT_POS] < meta[M_DIRTY_N]:
             # splits below appended children after the last fitted entry: fit those now
-            _fit_dirty(S, C, dirty, meta[M_FIT_POS], meta[M_DIRTY_N], fp)
+            _fit_dirty(S, dirty, meta[M_FIT_POS], meta[M_DIRTY_N])
             meta[M_FIT_POS] = meta[M_DIRTY_N]
         free_n = meta[M_NODE_FREE] + NC - meta[M_NODE_HWM]
         free_c = meta[M_CHUNK_FREE] + CC - meta[M_CHUNK_HWM]
@@ -601,7 +576,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
         n_flags[node, F_DIRTY] = 0
         if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT:
             continue
-        if n_stored[node] < 3:
+        if n_count[node] < 3:
             continue
         meta[M_RIGOROUS] += 1
         n_flags[node, F_FITTED] = 1
