@@ -249,3 +249,54 @@ def test_select_gives_the_same_normals_as_the_full_image():
     assert np.array_equal(np.isnan(full), np.isnan(part))
     assert np.nanmax(np.abs(full - part)) == 0.0
     assert np.isfinite(part[:, 0]).mean() > 0.8
+
+
+def _brute_force_fals(points, ring, half, min_valid, include_empty, idx):
+    """Per-pixel least squares n~^T v_i = 1 / rho_i (np.linalg.lstsq) over the window of each point in idx."""
+    rho = np.linalg.norm(points, axis=1)
+    az = np.mod(np.arctan2(points[:, 1], -points[:, 0]), 2 * np.pi)
+    col = np.floor(az / STEP + 0.5).astype(int) % N_COLS
+    img = np.full((N_RINGS, N_COLS), -1)
+    img[ring, col] = np.arange(len(points))
+    has = img >= 0
+    sin_el = np.array([np.mean(points[img[r][has[r]], 2] / rho[img[r][has[r]]]) for r in range(N_RINGS)])
+    out = np.full((len(idx), 3), np.nan)
+    for o, i in enumerate(idx):
+        r, c = ring[i], col[i]
+        A, b, rows, cols = [], [], set(), set()
+        for rr in range(max(0, r - half), min(N_RINGS, r + half + 1)):
+            for dc in range(-half, half + 1):
+                cc = (c + dc) % N_COLS
+                j = img[rr, cc]
+                if j >= 0:
+                    A.append(points[j] / rho[j])
+                    b.append(1.0 / rho[j])
+                    rows.add(rr)
+                    cols.add(dc)
+                elif include_empty:
+                    ce = np.sqrt(1 - sin_el[rr] ** 2)
+                    A.append([-ce * np.cos(cc * STEP), ce * np.sin(cc * STEP), sin_el[rr]])
+                    b.append(0.0)
+        if len(rows) < 2 or len(cols) < 2 or sum(bb > 0 for bb in b) < min_valid:
+            continue
+        n = np.linalg.lstsq(np.array(A), np.array(b), rcond=None)[0]
+        n /= np.linalg.norm(n)
+        out[o] = -n if n @ points[i] > 0 else n
+    return out
+
+
+@pytest.mark.parametrize("window,include_empty", [(3, False), (5, False), (3, True)])
+def test_fals_matches_brute_force_least_squares(window, include_empty):
+    """The box-summed normal equations vs a per-pixel lstsq of the same window (holes, edges, wrap, noise)."""
+    s = spin_scan([GROUND, WALL30, ((1.0, 0.0, 0.0), -5.0)], cylinders=[(3.0, 6.0, 1.5)], noise=0.01, seed=11)
+    keep = np.random.default_rng(4).random(len(s["ring"])) > 0.25
+    P, Rg = s["points"][keep], s["ring"][keep]
+    N = estimate_normals(P, Rg, N_RINGS, N_COLS, window=window, median=1, include_empty=include_empty)
+    rng = np.random.default_rng(1)
+    idx = np.r_[rng.choice(len(P), 2500, replace=False), np.nonzero(Rg == 0)[0][:100],
+                np.nonzero(Rg == N_RINGS - 1)[0][:100]]
+    ref = _brute_force_fals(P, Rg, window // 2, (window * window + 1) // 2, include_empty, idx)
+    ok = np.isfinite(ref[:, 0])
+    assert ok.sum() > 1500 and (~ok).sum() > 20  # both outcomes exercised (25 % holes)
+    np.testing.assert_array_equal(np.isfinite(N[idx, 0]), ok)
+    assert np.abs(N[idx][ok] - ref[ok]).max() < 1e-6

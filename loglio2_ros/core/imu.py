@@ -241,57 +241,101 @@ class ImuInitializer:
 # ---------------------------------------------------------------------------------------------------------
 # propagation kernels
 
+# The kernels below are written with explicit element loops instead of `@` (a BLAS call per product and
+# layout), array expressions and slice assignments: the same formulas, a fraction of the JIT compile time
+# (isolated cold compile of _propagate_nb 9.6 -> 2.8 s with so3 compiled) and no slower at these sizes.
+
+@njit(cache=True, nogil=True)
+def _mm3(A, B):
+    """A @ B of two 3x3 matrices."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True, nogil=True)
+def _scaled(w, s):
+    """w * s as a new contiguous 3-vector (the argument type so3 kernels are compiled for)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = w[i] * s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _sub3(a, b):
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[i] - b[i]
+    return out
+
+
 @njit(cache=True, nogil=True)
 def imu_step(R, p, v, bg, ba, g, wm, am, dt):
     """One discrete step (module docstring). am is already scaled to m/s^2. -> (R', p', v', a_w, w)."""
-    w = wm - bg
-    a = am - ba
-    Rh = R @ so3.exp(w * (0.5 * dt))
-    aw = Rh @ a + g
-    R1 = R @ so3.exp(w * dt)
-    p1 = p + v * dt + 0.5 * aw * dt * dt
-    v1 = v + aw * dt
+    w = _sub3(wm, bg)
+    a = _sub3(am, ba)
+    Rh = _mm3(R, so3.exp(_scaled(w, 0.5 * dt)))
+    R1 = _mm3(R, so3.exp(_scaled(w, dt)))
+    aw = np.empty(3)
+    p1 = np.empty(3)
+    v1 = np.empty(3)
+    for i in range(3):
+        aw[i] = Rh[i, 0] * a[0] + Rh[i, 1] * a[1] + Rh[i, 2] * a[2] + g[i]  # R Exp(w dt/2) a + g
+        p1[i] = p[i] + v[i] * dt + 0.5 * aw[i] * dt * dt
+        v1[i] = v[i] + aw[i] * dt
     return R1, p1, v1, aw, w
 
 
 @njit(cache=True, nogil=True)
 def step_jacobians(R, bg, ba, wm, am, dt):
-    """F (18,18) = d x'/d x and G (18,12) = d x'/d w (w = n_g, n_a, n_bg, n_ba) of `imu_step`."""
-    w = wm - bg
-    a = am - ba
-    Eh = so3.exp(w * (0.5 * dt))
-    Rh = R @ Eh
-    Jr = so3.right_jacobian(w * dt)
-    Jh = so3.right_jacobian(w * (0.5 * dt))
-    d_th = -(R @ so3.skew(Eh @ a))  # d a_w / d theta
-    d_bg = (Rh @ so3.skew(a) @ Jh) * (0.5 * dt)  # d a_w / d b_g
-    F = np.eye(18)
-    G = np.zeros((18, 12))
+    """F (18,18) = d x'/d x and G (18,12) = d x'/d w (w = n_g, n_a, n_bg, n_ba) of `imu_step`.
+
+    Rows 9..17 of F are the identity (biases and gravity are constant over a step); `_propagate_nb` uses that.
+    """
+    w = _sub3(wm, bg)
+    a = _sub3(am, ba)
+    Eh = so3.exp(_scaled(w, 0.5 * dt))
+    Rh = _mm3(R, Eh)
+    Jr = so3.right_jacobian(_scaled(w, dt))
+    Jh = so3.right_jacobian(_scaled(w, 0.5 * dt))
+    Er = so3.exp(_scaled(w, -dt))
+    ea = np.empty(3)
+    for i in range(3):
+        ea[i] = Eh[i, 0] * a[0] + Eh[i, 1] * a[1] + Eh[i, 2] * a[2]
+    R_ea = _mm3(R, so3.skew(ea))  # d a_w / d theta = -R [Exp(w dt/2) a]x
+    d_bg = _mm3(_mm3(Rh, so3.skew(a)), Jh)  # d a_w / d b_g = R Exp(w dt/2) [a]x J_r(w dt/2) dt/2
+    hd = 0.5 * dt
     h2 = 0.5 * dt * dt
-    Er = so3.exp(-w * dt)
-    # element by element, the same values as the block expressions F[3:6, 9:12] = -Jr * dt etc. (one loop
-    # instead of one inlined slice assignment per block: a shorter JIT compile)
+    F = np.zeros((18, 18))
+    for i in range(18):
+        F[i, i] = 1.0
+    G = np.zeros((18, 12))
     for i in range(3):
         for j in range(3):
             e = 1.0 if i == j else 0.0
+            dth = -R_ea[i, j]
+            dbg = d_bg[i, j] * hd
             # rotation
             F[3 + i, 3 + j] = Er[i, j]
             F[3 + i, 9 + j] = -Jr[i, j] * dt
             # position
             F[0 + i, 6 + j] = e * dt
-            F[0 + i, 3 + j] = d_th[i, j] * h2
-            F[0 + i, 9 + j] = d_bg[i, j] * h2
+            F[0 + i, 3 + j] = dth * h2
+            F[0 + i, 9 + j] = dbg * h2
             F[0 + i, 12 + j] = -Rh[i, j] * h2
             F[0 + i, 15 + j] = e * h2
             # velocity
-            F[6 + i, 3 + j] = d_th[i, j] * dt
-            F[6 + i, 9 + j] = d_bg[i, j] * dt
+            F[6 + i, 3 + j] = dth * dt
+            F[6 + i, 9 + j] = dbg * dt
             F[6 + i, 12 + j] = -Rh[i, j] * dt
             F[6 + i, 15 + j] = e * dt
             # noise: n_g like b_g, n_a like b_a, bias random walks
             G[3 + i, 0 + j] = -Jr[i, j] * dt
-            G[0 + i, 0 + j] = d_bg[i, j] * h2
-            G[6 + i, 0 + j] = d_bg[i, j] * dt
+            G[0 + i, 0 + j] = dbg * h2
+            G[6 + i, 0 + j] = dbg * dt
             G[0 + i, 3 + j] = -Rh[i, j] * h2
             G[6 + i, 3 + j] = -Rh[i, j] * dt
             G[9 + i, 6 + j] = e * dt
@@ -307,30 +351,56 @@ def _propagate_nb(R, p, v, bg, ba, g, P, dts, ws, accs, qscale, qdiag):
     vs = np.empty((n + 1, 3))
     aws = np.zeros((n + 1, 3))
     oms = np.zeros((n + 1, 3))
-    Rs[0] = R
-    ps[0] = p
-    vs[0] = v
-    GQ = np.empty((18, 12))
+    for i in range(3):
+        ps[0, i] = p[i]
+        vs[0, i] = v[i]
+        for j in range(3):
+            Rs[0, i, j] = R[i, j]
+    Pk = P.copy()
+    FP = np.empty((18, 18))
+    gq = np.empty(12)
     for k in range(n):
         F, G = step_jacobians(R, bg, ba, ws[k], accs[k], dts[k])
         R, p, v, aw, om = imu_step(R, p, v, bg, ba, g, ws[k], accs[k], dts[k])
-        aws[k] = aw
-        oms[k] = om
-        for j in range(12):  # GQ = G * (qdiag * qscale[k]): scales column j by Q_jj
-            qj = qdiag[j] * qscale[k]
-            for i in range(18):
-                GQ[i, j] = G[i, j] * qj
-        P = F @ P @ F.T + GQ @ G.T
-        Rs[k + 1] = R
-        ps[k + 1] = p
-        vs[k + 1] = v
+        # P <- F P F^T + G diag(Q_jj qscale_k) G^T; rows 9..17 of F are the identity, so F P needs rows 0..8
+        # only and (F P) F^T columns 9..17 are copies (the zero / unit terms skipped add exactly nothing)
+        for i in range(9):
+            for j in range(18):
+                s = 0.0
+                for m in range(18):
+                    s += F[i, m] * Pk[m, j]
+                FP[i, j] = s
+        for i in range(9, 18):
+            for j in range(18):
+                FP[i, j] = Pk[i, j]
+        for m in range(12):
+            gq[m] = qdiag[m] * qscale[k]
+        for i in range(18):
+            for j in range(18):
+                if j < 9:
+                    s = 0.0
+                    for m in range(18):
+                        s += FP[i, m] * F[j, m]
+                else:
+                    s = FP[i, j]
+                for m in range(12):
+                    s += G[i, m] * gq[m] * G[j, m]
+                Pk[i, j] = s
+        for i in range(3):
+            aws[k, i] = aw[i]
+            oms[k, i] = om[i]
+            ps[k + 1, i] = p[i]
+            vs[k + 1, i] = v[i]
+            for j in range(3):
+                Rs[k + 1, i, j] = R[i, j]
     if n > 0:
-        aws[n] = aws[n - 1]
-        oms[n] = oms[n - 1]
+        for i in range(3):
+            aws[n, i] = aws[n - 1, i]
+            oms[n, i] = oms[n - 1, i]
     Ps = np.empty((18, 18))
     for i in range(18):  # 0.5 (P + P^T)
         for j in range(18):
-            Ps[i, j] = 0.5 * (P[i, j] + P[j, i])
+            Ps[i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
     return Rs, ps, vs, aws, oms, Ps
 
 

@@ -112,91 +112,129 @@ def _row_elevation_sin(rng, vec):
     return s
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _fals_normals(rng, vec, half, min_valid, include_empty, out):
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fals_normals(rng, vec, half, min_valid, include_empty, sin_el, out):
     """Per valid pixel n = M^-1 b over the (2 half + 1)^2 window, normalised, facing the sensor.
 
+    M = sum v v^T and b = sum v / rho are box sums: each pixel's contribution is formed once, summed along
+    its row over the window width (rolling buffer of 2 half + 1 rows, wrapped at 360 deg), then the row sums
+    are summed over the window rows (clipped at the image edges). The counts of valid pixels and the
+    occupied rows / columns of every window come the same way from per-row bit masks. Row by row, in
+    structure-of-arrays scratch so the sums and the solve vectorise; serial (faster than the former
+    per-window prange loop on 2 cores, and much cheaper to compile).
+    sin_el (R,): mean sin(elevation) per row, used for empty pixels when include_empty.
     out (R, C, 3) is written for every pixel (NaN where no normal). Returns the number of valid
     pixels left without a normal.
     """
     R = rng.shape[0]
     C = rng.shape[1]
-    if include_empty:
-        sin_el = _row_elevation_sin(rng, vec)
-    else:
-        sin_el = np.zeros(R)
+    W = 2 * half + 1
     step = _TWO_PI / C
+    q = np.empty((9, C + 2 * half))  # contributions of one row: M upper triangle (6), b (3); wrapped ends
+    qm = np.empty(C + 2 * half, dtype=np.int64)  # 1 where the pixel is valid
+    H = np.empty((W, 9, C))  # row sums over the window width, for the last W rows
+    Hn = np.empty((W, C), dtype=np.int64)  # valid pixels in the row window
+    Hm = np.empty((W, C), dtype=np.int64)  # bit d set: column c - half + d valid
+    A = np.empty((9, C))
+    cnt = np.empty(C, dtype=np.int64)
+    nrow = np.empty(C, dtype=np.int64)
+    cols = np.empty(C, dtype=np.int64)
+    sol = np.empty((5, C))
+    slots = np.empty(W, dtype=np.int64)
     n_fail = 0
-    for r in prange(R):  # rows are independent: each pixel writes only its own normal
-        for c in range(C):
-            out[r, c, 0] = np.nan
-            out[r, c, 1] = np.nan
-            out[r, c, 2] = np.nan
-            if rng[r, c] <= 0.0:
-                continue
-            m00 = 0.0
-            m01 = 0.0
-            m02 = 0.0
-            m11 = 0.0
-            m12 = 0.0
-            m22 = 0.0
-            b0 = 0.0
-            b1 = 0.0
-            b2 = 0.0
-            cnt = 0
-            row_min = R
-            row_max = -1
-            col_min = 2 * half + 1
-            col_max = -1
-            for dr in range(-half, half + 1):
-                rr = r + dr
-                if rr < 0 or rr >= R:
-                    continue
-                for dc in range(-half, half + 1):
-                    cc = c + dc  # horizontal wrap-around at 360 deg (|dc| < C: no modulo needed)
-                    if cc < 0:
-                        cc += C
-                    elif cc >= C:
-                        cc -= C
-                    rho = rng[rr, cc]
-                    if rho > 0.0:
-                        v0 = vec[rr, cc, 0]
-                        v1 = vec[rr, cc, 1]
-                        v2 = vec[rr, cc, 2]
-                        inv = 1.0 / rho
-                        b0 += v0 * inv
-                        b1 += v1 * inv
-                        b2 += v2 * inv
-                        cnt += 1
-                        if rr < row_min:
-                            row_min = rr
-                        if rr > row_max:
-                            row_max = rr
-                        k = dc + half
-                        if k < col_min:
-                            col_min = k
-                        if k > col_max:
-                            col_max = k
-                    elif include_empty:
-                        # reference "approximate" M: mean bearing of the empty pixel, b contribution 0
-                        se = sin_el[rr]
-                        ce = math.sqrt(max(0.0, 1.0 - se * se))
-                        th = cc * step
+    for r in range(-half, R):
+        rn = r + half  # the row entering the buffer
+        if rn < R:
+            slot = rn % W
+            for c in range(C):
+                rho = rng[rn, c]
+                v0 = vec[rn, c, 0]  # 0 at empty pixels
+                v1 = vec[rn, c, 1]
+                v2 = vec[rn, c, 2]
+                ok = rho > 0.0
+                inv = 1.0 / rho if ok else 0.0
+                j = c + half
+                q[0, j] = v0 * v0
+                q[1, j] = v0 * v1
+                q[2, j] = v0 * v2
+                q[3, j] = v1 * v1
+                q[4, j] = v1 * v2
+                q[5, j] = v2 * v2
+                q[6, j] = v0 * inv
+                q[7, j] = v1 * inv
+                q[8, j] = v2 * inv
+                qm[j] = 1 if ok else 0
+            if include_empty:
+                # reference "approximate" M: mean bearing of the empty pixel, b contribution 0
+                se = sin_el[rn]
+                ce = math.sqrt(max(0.0, 1.0 - se * se))
+                for c in range(C):
+                    if rng[rn, c] <= 0.0:
+                        th = c * step
                         v0 = -ce * math.cos(th)
                         v1 = ce * math.sin(th)
                         v2 = se
-                    else:
-                        continue
-                    m00 += v0 * v0
-                    m01 += v0 * v1
-                    m02 += v0 * v2
-                    m11 += v1 * v1
-                    m12 += v1 * v2
-                    m22 += v2 * v2
-            if cnt < min_valid or row_max <= row_min or col_max <= col_min:
-                n_fail += 1
-                continue
-            # n~ = M^-1 b = adj(M) b / det(M); the scale is dropped by the normalisation
+                        j = c + half
+                        q[0, j] = v0 * v0
+                        q[1, j] = v0 * v1
+                        q[2, j] = v0 * v2
+                        q[3, j] = v1 * v1
+                        q[4, j] = v1 * v2
+                        q[5, j] = v2 * v2
+            for d in range(half):  # horizontal wrap-around at 360 deg
+                for k in range(9):
+                    q[k, d] = q[k, C + d]
+                    q[k, C + half + d] = q[k, half + d]
+                qm[d] = qm[C + d]
+                qm[C + half + d] = qm[half + d]
+            for k in range(9):
+                for c in range(C):
+                    H[slot, k, c] = q[k, c]
+                for d in range(1, W):
+                    for c in range(C):
+                        H[slot, k, c] += q[k, c + d]
+            for c in range(C):
+                Hn[slot, c] = qm[c]
+                Hm[slot, c] = qm[c]
+            for d in range(1, W):
+                for c in range(C):
+                    Hn[slot, c] += qm[c + d]
+                    Hm[slot, c] |= qm[c + d] << d
+        if r < 0:
+            continue
+        # window sums of row r: rows r - half .. r + half clipped to the image
+        r0 = max(0, r - half)
+        nr = min(R - 1, r + half) - r0 + 1
+        for j in range(nr):
+            slots[j] = (r0 + j) % W
+        s = slots[0]
+        for k in range(9):
+            for c in range(C):
+                A[k, c] = H[s, k, c]
+        for c in range(C):
+            cnt[c] = Hn[s, c]
+            cols[c] = Hm[s, c]
+            nrow[c] = 1 if Hm[s, c] != 0 else 0
+        for j in range(1, nr):
+            s = slots[j]
+            for k in range(9):
+                for c in range(C):
+                    A[k, c] += H[s, k, c]
+            for c in range(C):
+                cnt[c] += Hn[s, c]
+                cols[c] |= Hm[s, c]
+                nrow[c] += 1 if Hm[s, c] != 0 else 0
+        # n~ = M^-1 b = adj(M) b / det(M); the scale is dropped by the normalisation
+        for c in range(C):
+            m00 = A[0, c]
+            m01 = A[1, c]
+            m02 = A[2, c]
+            m11 = A[3, c]
+            m12 = A[4, c]
+            m22 = A[5, c]
+            b0 = A[6, c]
+            b1 = A[7, c]
+            b2 = A[8, c]
             a00 = m11 * m22 - m12 * m12
             a01 = m02 * m12 - m01 * m22
             a02 = m01 * m12 - m02 * m11
@@ -205,19 +243,32 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, out):
             a22 = m00 * m11 - m01 * m01
             det = m00 * a00 + m01 * a01 + m02 * a02
             tr = m00 + m11 + m22
-            if not (det > 1e-22 * tr * tr * tr):
-                n_fail += 1
-                continue
             n0 = a00 * b0 + a01 * b1 + a02 * b2
             n1 = a01 * b0 + a11 * b1 + a12 * b2
             n2 = a02 * b0 + a12 * b1 + a22 * b2
             nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            if not (nn > 0.0) or not np.isfinite(nn):
-                n_fail += 1
+            sol[0, c] = n0 / nn
+            sol[1, c] = n1 / nn
+            sol[2, c] = n2 / nn
+            sol[3, c] = det - 1e-22 * tr * tr * tr  # > 0: M not singular
+            sol[4, c] = nn
+        for c in range(C):
+            valid = rng[r, c] > 0.0
+            cl = cols[c]
+            nn = sol[4, c]
+            # too few valid pixels, all on one row or one column, a singular M: no normal
+            good = (valid and cnt[c] >= min_valid and nrow[c] >= 2 and (cl & (cl - 1)) != 0 and sol[3, c] > 0.0
+                    and nn > 0.0 and nn < np.inf)
+            if not good:
+                out[r, c, 0] = np.nan
+                out[r, c, 1] = np.nan
+                out[r, c, 2] = np.nan
+                if valid:
+                    n_fail += 1
                 continue
-            n0 /= nn
-            n1 /= nn
-            n2 /= nn
+            n0 = sol[0, c]
+            n1 = sol[1, c]
+            n2 = sol[2, c]
             # flip towards the sensor: n . p > 0 -> -n (p = rho v)
             if n0 * vec[r, c, 0] + n1 * vec[r, c, 1] + n2 * vec[r, c, 2] > 0.0:
                 n0 = -n0
@@ -518,8 +569,8 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     if n_rings < 1 or n_cols < 3:
         raise ValueError(f"range image must be at least 1 x 3, got {n_rings} x {n_cols}")
     window = int(window)
-    if window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be odd and >= 3, got {window}")
+    if window < 3 or window % 2 == 0 or window > 63:
+        raise ValueError(f"window must be odd and in [3, 63], got {window}")
     median = int(median)
     if median < 0 or (median > 1 and median % 2 == 0):
         raise ValueError(f"median must be 0, 1 or odd, got {median}")
@@ -534,7 +585,8 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     pix = np.empty(pts.shape[0], dtype=np.int64)
     n_bad = _build_image(pts, rg, n_rings, n_cols, rng, vec, pix)
     nrm = np.empty((n_rings, n_cols, 3))
-    n_fail = _fals_normals(rng, vec, window // 2, min_valid, bool(include_empty), nrm)
+    sin_el = _row_elevation_sin(rng, vec) if include_empty else np.zeros(n_rings)
+    n_fail = _fals_normals(rng, vec, window // 2, min_valid, bool(include_empty), sin_el, nrm)
     if select is not None:
         pix = np.ascontiguousarray(pix[np.asarray(select, dtype=np.int64)])
     out = np.empty((pix.shape[0], 3))
