@@ -388,6 +388,9 @@ def plane_apply_rigorous_idx_nb(points, covs, idx, n, center, A, evals, evecs, c
 #   [0:3] sum x, [3:9] sum x x^T, [9:15] sum Sigma, [15 + 6a + c] sum x_a Sigma_c, [33 + 6p + c] sum (x x^T)_p Sigma_c
 MOM_SIZE = 69
 _M_X, _M_XX, _M_S, _M_XS, _M_XXS = 0, 3, 9, 15, 33
+# scratch of the recompute: q, C1, C2, P, F, N2|N3
+_W_Q, _W_C1, _W_C2, _W_P, _W_F, _W_N = 0, 3, 21, 57, 93, 111
+MOM_WS = 117  # scratch length of `plane_apply_rigorous_moments_nb`
 
 
 @njit(cache=True, nogil=True)
@@ -419,45 +422,40 @@ def plane_moments_add_nb(mom, x0, x1, x2, cov):
 
 
 @njit(cache=True, nogil=True)
-def _uSu(S6, U, l, m):
-    """u_l^T S u_m for the symmetric S given as 6 pairs."""
+def _uSu(ws, o, U, l, m):
+    """u_l^T S u_m for the symmetric S stored as 6 pairs at ws[o:o + 6]."""
     v = 0.0
     for c in range(3):
         for d in range(3):
-            v += U[c, l] * S6[_pair(c, d)] * U[d, m]
+            v += U[c, l] * ws[o + _pair(c, d)] * U[d, m]
     return v
 
 
 @njit(cache=True, nogil=True)
 def _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eigvar, ws):
     """Rigorous statistics (eqs. (1), (11), (13)) of the n points summarised by mom, about origin; evecs must
-    be all zero on entry (as in `_rigorous_into_nb`). ws: scratch (>= 96,)."""
+    be all zero on entry (as in `_rigorous_into_nb`). ws: scratch (MOM_WS,)."""
     nf = float(n)
-    q0 = mom[_M_X] / nf
-    q1 = mom[_M_X + 1] / nf
-    q2 = mom[_M_X + 2] / nf
-    q = (q0, q1, q2)
     for a in range(3):
-        center[a] = origin[a] + q[a]
+        ws[_W_Q + a] = mom[_M_X + a] / nf
+    for a in range(3):
+        center[a] = origin[a] + ws[_W_Q + a]
         for b in range(3):
-            A[a, b] = mom[_M_XX + _pair(a, b)] / nf - q[a] * q[b]  # eq. (1)
+            A[a, b] = mom[_M_XX + _pair(a, b)] / nf - ws[_W_Q + a] * ws[_W_Q + b]  # eq. (1)
     plane_eigen_nb(A, evals, evecs)
     U = evecs
-    # centred moments: sum d_a Sigma (C1, 3 x 6) and sum d_a d_b Sigma (C2, 6 x 6), d = x - q
-    C1 = ws[0:18]
-    C2 = ws[18:54]
+    # centred moments, d = x - q: C1 = sum d_a Sigma (3 x 6), C2 = sum d_a d_b Sigma (6 pairs x 6)
     for a in range(3):
+        qa = ws[_W_Q + a]
         for c in range(6):
-            C1[6 * a + c] = mom[_M_XS + 6 * a + c] - q[a] * mom[_M_S + c]
-    for a in range(3):
+            ws[_W_C1 + 6 * a + c] = mom[_M_XS + 6 * a + c] - qa * mom[_M_S + c]
         for b in range(a, 3):
+            qb = ws[_W_Q + b]
             p = _pair(a, b)
             for c in range(6):
-                C2[6 * p + c] = (mom[_M_XXS + 6 * p + c] - q[a] * mom[_M_XS + 6 * b + c]
-                                 - q[b] * mom[_M_XS + 6 * a + c] + q[a] * q[b] * mom[_M_S + c])
-    # point indices into the eigenbasis: P_jk = sum_i c_j c_k Sigma_i (6 pairs jk, each a symmetric Sigma sum),
-    # F_j = sum_i c_j Sigma_i, with c_j = d_i . u_j
-    P = ws[54:90]
+                ws[_W_C2 + 6 * p + c] = (mom[_M_XXS + 6 * p + c] - qa * mom[_M_XS + 6 * b + c]
+                                         - qb * mom[_M_XS + 6 * a + c] + qa * qb * mom[_M_S + c])
+    # into the eigenbasis, c_j = d . u_j: P_jk = sum c_j c_k Sigma (6 pairs jk), F_j = sum c_j Sigma
     for j in range(3):
         for k in range(j, 3):
             pj = _pair(j, k)
@@ -465,52 +463,44 @@ def _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eig
                 v = 0.0
                 for a in range(3):
                     for b in range(3):
-                        v += U[a, j] * U[b, k] * C2[6 * _pair(a, b) + c]
-                P[6 * pj + c] = v
-    F = ws[90:108]
-    for j in range(3):
+                        v += U[a, j] * U[b, k] * ws[_W_C2 + 6 * _pair(a, b) + c]
+                ws[_W_P + 6 * pj + c] = v
         for c in range(6):
             v = 0.0
             for a in range(3):
-                v += U[a, j] * C1[6 * a + c]
-            F[6 * j + c] = v
-    l1, l2, l3 = evals[0], evals[1], evals[2]
-    ig2 = _inv_gap(l1, l2, l3) / nf
-    ig3 = _inv_gap(l1, l3, l3) / nf
-    # E(jk; l, m) = sum_i c_j c_k u_l^T Sigma_i u_m
-    P00, P01, P02, P11, P12, P22 = P[0:6], P[6:12], P[12:18], P[18:24], P[24:30], P[30:36]
+                v += U[a, j] * ws[_W_C1 + 6 * a + c]
+            ws[_W_F + 6 * j + c] = v
+    ig2 = _inv_gap(evals[0], evals[1], evals[2]) / nf
+    ig3 = _inv_gap(evals[0], evals[2], evals[2]) / nf
+    # E(jk; l, m) = sum_i c_j c_k u_l^T Sigma_i u_m = _uSu(ws, _W_P + 6 * pair(j, k), U, l, m)
+    P00, P01, P02, P11, P12, P22 = _W_P, _W_P + 6, _W_P + 12, _W_P + 18, _W_P + 24, _W_P + 30
     f = 4.0 / (nf * nf)
-    eigvar[0] = f * _uSu(P00, U, 0, 0)  # eq. (11)
-    eigvar[1] = f * _uSu(P11, U, 1, 1)
-    eigvar[2] = f * _uSu(P22, U, 2, 2)
+    eigvar[0] = f * _uSu(ws, P00, U, 0, 0)  # eq. (11)
+    eigvar[1] = f * _uSu(ws, P11, U, 1, 1)
+    eigvar[2] = f * _uSu(ws, P22, U, 2, 2)
     # eq. (13), the same sums as `_rigorous_from_center_nb`
-    M22 = (_uSu(P00, U, 1, 1) + 2.0 * _uSu(P01, U, 0, 1) + _uSu(P11, U, 0, 0)) * ig2 * ig2
-    M33 = (_uSu(P00, U, 2, 2) + 2.0 * _uSu(P02, U, 0, 2) + _uSu(P22, U, 0, 0)) * ig3 * ig3
-    M23 = (_uSu(P00, U, 1, 2) + _uSu(P02, U, 0, 1) + _uSu(P01, U, 0, 2) + _uSu(P12, U, 0, 0)) * ig2 * ig3
-    N2 = ws[108:111]
-    N3 = ws[111:114]
+    M22 = (_uSu(ws, P00, U, 1, 1) + 2.0 * _uSu(ws, P01, U, 0, 1) + _uSu(ws, P11, U, 0, 0)) * ig2 * ig2
+    M33 = (_uSu(ws, P00, U, 2, 2) + 2.0 * _uSu(ws, P02, U, 0, 2) + _uSu(ws, P22, U, 0, 0)) * ig3 * ig3
+    M23 = (_uSu(ws, P00, U, 1, 2) + _uSu(ws, P02, U, 0, 1) + _uSu(ws, P01, U, 0, 2)
+           + _uSu(ws, P12, U, 0, 0)) * ig2 * ig3
     for b in range(3):
-        h1 = 0.0  # sum_i c1 (U^T Sigma)_{1b}, etc.
+        h1 = 0.0  # sum_i c1 (U^T Sigma)_{2b} + c2 (U^T Sigma)_{1b}, and the same with u3 / c3
         h2 = 0.0
-        h3 = 0.0
-        h4 = 0.0
         for c in range(3):
-            h1 += U[c, 1] * F[_pair(c, b)]
-            h2 += U[c, 0] * F[6 + _pair(c, b)]
-            h3 += U[c, 2] * F[_pair(c, b)]
-            h4 += U[c, 0] * F[12 + _pair(c, b)]
-        N2[b] = (h1 + h2) * ig2
-        N3[b] = (h3 + h4) * ig3
+            h1 += U[c, 1] * ws[_W_F + _pair(c, b)] + U[c, 0] * ws[_W_F + 6 + _pair(c, b)]
+            h2 += U[c, 2] * ws[_W_F + _pair(c, b)] + U[c, 0] * ws[_W_F + 12 + _pair(c, b)]
+        ws[_W_N + b] = h1 * ig2
+        ws[_W_N + 3 + b] = h2 * ig3
     for a in range(3):
         for b in range(3):
             u2a, u3a, u2b, u3b = U[a, 1], U[a, 2], U[b, 1], U[b, 2]
             cov6[a, b] = M22 * u2a * u2b + M23 * (u2a * u3b + u3a * u2b) + M33 * u3a * u3b  # Sigma_nn
-            cov6[a, 3 + b] = (u2a * N2[b] + u3a * N3[b]) / nf  # Sigma_nq
+            cov6[a, 3 + b] = (u2a * ws[_W_N + b] + u3a * ws[_W_N + 3 + b]) / nf  # Sigma_nq
             cov6[3 + b, a] = cov6[a, 3 + b]
             cov6[3 + a, 3 + b] = mom[_M_S + _pair(a, b)] / (nf * nf)  # Sigma_qq
 
 
-MOM_WS = 114  # scratch length of `plane_apply_rigorous_moments_nb`
+
 
 
 @njit(cache=True, nogil=True)

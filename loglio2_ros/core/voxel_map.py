@@ -72,7 +72,7 @@ class VoxelMap:
                  lambda_threshold=1e-3, normal_threshold=1e-3, det_range=100.0, mode="lufa",
                  check_normal=True, sigma_num=3.0, inplane_k=3.0, sort_by_variance=False,
                  update_size_threshold=5,
-                 prune_step=None, initial_nodes=4096, initial_chunks=4096):
+                 prune_step=None, initial_nodes=32768, initial_chunks=65536):
         if voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
         if not 0 <= int(max_layer) <= 8:
@@ -144,7 +144,8 @@ class VoxelMap:
         old = self._nodes
         new = {}
         for name, shape, dtype, fill in _NODE_FIELDS:
-            a = np.full((cap,) + shape, fill, dtype=dtype)
+            # zero fill through calloc: pages of unused capacity are never touched (no RSS, no cost)
+            a = np.zeros((cap,) + shape, dtype=dtype) if fill == 0 else np.full((cap,) + shape, fill, dtype=dtype)
             if name in old:
                 n = old[name].shape[0]
                 a[:n] = old[name]
@@ -300,8 +301,9 @@ class VoxelMap:
         """Map statistics for summaries: voxels, planes, per-layer histograms, points, memory."""
         nodes, planes, frozen, pts_leaves, pts_stored = K.stats_kernel(self._S, self._meta, self.max_layer)
         m = self._meta
-        nbytes = sum(a.nbytes for a in self._nodes.values())
-        nbytes += sum(a.nbytes for a in self._chunks) + self._free_chunks.nbytes
+        # storage in use (up to the high-water marks; capacity beyond them is reserved address space only)
+        nbytes = sum(a.nbytes for a in self._nodes.values()) * int(m[K.M_NODE_HWM]) // self._node_cap
+        nbytes += (sum(a.nbytes for a in self._chunks) + self._free_chunks.nbytes) * int(m[K.M_CHUNK_HWM]) // self._chunk_cap
         nbytes += 48 * len(self._dict)          # typed dict entry (key, value, hash, index) estimate
         return {
             "roots": len(self._dict),

@@ -331,15 +331,62 @@ def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, sort_v
                            root_index(points[i, 2], voxel_size))
         n += 1
     if n > 1:
-        tmp = order[:n].copy()
-        kk = keys[:n]
-        if sort_variance:
-            idx = np.argsort(tr[:n], kind="mergesort")
-            kk = kk[idx]
-            tmp = tmp[idx]
-        idx2 = np.argsort(kk, kind="mergesort")      # stable: keeps the variance order per voxel
-        for j in range(n):
-            order[j] = tmp[idx2[j]]
+        # stable merge sort of the kept points by (root key, covariance trace when sort_variance); written out
+        # here rather than two np.argsort calls, which cost ~2 s of numba compile time for 5700 points a scan
+        if not sort_variance:
+            for j in range(n):
+                tr[j] = 0.0
+        _merge_sort_by(keys, tr, order, n)
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _merge_sort_by(k1, k2, order, n):
+    """Sort order[:n] in place, stably, by (k1, k2) where k1[j], k2[j] belong to order[j] on entry."""
+    a_i = order[:n].copy()
+    a_1 = k1[:n].copy()
+    a_2 = k2[:n].copy()
+    b_i = np.empty(n, dtype=np.int64)
+    b_1 = np.empty(n, dtype=np.int64)
+    b_2 = np.empty(n)
+    width = 1
+    while width < n:
+        lo = 0
+        while lo < n:
+            mid = min(lo + width, n)
+            hi = min(lo + 2 * width, n)
+            i, j, o = lo, mid, lo
+            while i < mid and j < hi:
+                if a_1[j] < a_1[i] or (a_1[j] == a_1[i] and a_2[j] < a_2[i]):
+                    b_i[o] = a_i[j]
+                    b_1[o] = a_1[j]
+                    b_2[o] = a_2[j]
+                    j += 1
+                else:
+                    b_i[o] = a_i[i]
+                    b_1[o] = a_1[i]
+                    b_2[o] = a_2[i]
+                    i += 1
+                o += 1
+            while i < mid:
+                b_i[o] = a_i[i]
+                b_1[o] = a_1[i]
+                b_2[o] = a_2[i]
+                i += 1
+                o += 1
+            while j < hi:
+                b_i[o] = a_i[j]
+                b_1[o] = a_1[j]
+                b_2[o] = a_2[j]
+                j += 1
+                o += 1
+            lo = hi
+        a_i, b_i = b_i, a_i
+        a_1, b_1 = b_1, a_1
+        a_2, b_2 = b_2, a_2
+        width *= 2
+    for j in range(n):
+        order[j] = a_i[j]
     return n
 
 
