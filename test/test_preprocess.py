@@ -242,3 +242,26 @@ def test_invalid_arguments_are_refused():
     with pytest.raises(ValueError):
         preprocess(Scan(0.0, np.zeros((4, 2))), 1.0, 1, 32, 360)
     assert len(preprocess(Scan(0.0, np.zeros(0)), 1.0, 1, 32, 360)) == 0
+
+
+def test_voxel_downsample_order_ties_and_cloud_order():
+    """Output order is (mean time, voxel key); the voxels do not depend on the cloud order."""
+    rng = np.random.default_rng(21)
+    n = 3000
+    pts = rng.uniform(-4, 4, (n, 3))
+    nrm = np.tile([0.0, 0.0, 1.0], (n, 1))
+    t = np.round(rng.uniform(0, 0.1, n), 2)  # many equal mean times
+    t[: n // 3] = 0.0
+    P, T, N = voxel_downsample(pts, t, nrm, 0.9)
+    keys = np.floor(P / 0.9).astype(int)
+    assert len({tuple(k) for k in keys}) == len(P)
+    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0], T))  # time first, then x, y, z
+    np.testing.assert_array_equal(order, np.arange(len(P)))
+    assert np.sum(np.diff(T) == 0) > 100  # ties were exercised
+    perm = rng.permutation(n)
+    P2, T2, N2 = voxel_downsample(pts[perm], t[perm], nrm[perm], 0.9)  # sums in another order: rounding
+    k2 = np.floor(P2 / 0.9).astype(int)
+    a, b = np.lexsort(keys.T[::-1]), np.lexsort(k2.T[::-1])
+    np.testing.assert_array_equal(keys[a], k2[b])
+    np.testing.assert_allclose(P2[b], P[a], atol=1e-12)
+    np.testing.assert_allclose(T2[b], T[a], atol=1e-15)

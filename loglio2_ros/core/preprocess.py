@@ -6,6 +6,7 @@ Every point that is dropped is counted in `PreprocessedScan.counters`.
 """
 import logging
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -240,41 +241,68 @@ def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, keep)
 
 
 @njit(cache=True, nogil=True)
-def _voxel_reduce(points, times, normals, intensity, order, starts, out_p, out_t, out_n, out_i):
-    """Per group of `order[starts[g]:starts[g+1]]`: centroid, mean time, mean intensity, mean valid normal."""
-    G = starts.shape[0] - 1
+def _voxel_group(points, leaf, times, normals, intensity, table):
+    """Leaf-voxel grouping by hashing (one pass, no sort of the points) and the per-voxel means.
+
+    table: int64 scratch of a power-of-two size >= 2 N (open addressing, linear probing). Groups are numbered
+    in order of first occurrence; members are summed in cloud order (the order a stable sort by voxel key
+    gives, so the means are the same to the bit). Returns (keys (G, 3), centroid, mean time, mean valid
+    normal renormalised or NaN, mean intensity), G voxels.
+    """
+    n = points.shape[0]
+    mask = table.shape[0] - 1
+    for h in range(table.shape[0]):
+        table[h] = -1
+    keys = np.empty((n, 3), dtype=np.int64)
+    acc = np.zeros((n, 8))  # sum x, y, z, t, intensity, nx, ny, nz
+    cnt = np.zeros(n, dtype=np.int64)
+    ncnt = np.zeros(n, dtype=np.int64)
+    G = 0
+    for i in range(n):
+        kx = int(math.floor(points[i, 0] / leaf))
+        ky = int(math.floor(points[i, 1] / leaf))
+        kz = int(math.floor(points[i, 2] / leaf))
+        h = ((kx * 73856093) ^ (ky * 19349663) ^ (kz * 83492791)) & mask
+        while True:
+            g = table[h]
+            if g < 0:
+                g = G
+                G += 1
+                table[h] = g
+                keys[g, 0] = kx
+                keys[g, 1] = ky
+                keys[g, 2] = kz
+                break
+            if keys[g, 0] == kx and keys[g, 1] == ky and keys[g, 2] == kz:
+                break
+            h = (h + 1) & mask
+        acc[g, 0] += points[i, 0]
+        acc[g, 1] += points[i, 1]
+        acc[g, 2] += points[i, 2]
+        acc[g, 3] += times[i]
+        acc[g, 4] += intensity[i]
+        cnt[g] += 1
+        if np.isfinite(normals[i, 0]) and np.isfinite(normals[i, 1]) and np.isfinite(normals[i, 2]):
+            acc[g, 5] += normals[i, 0]
+            acc[g, 6] += normals[i, 1]
+            acc[g, 7] += normals[i, 2]
+            ncnt[g] += 1
+    out_p = np.empty((G, 3))
+    out_t = np.empty(G)
+    out_n = np.empty((G, 3))
+    out_i = np.empty(G)
     for g in range(G):
-        a = starts[g]
-        b = starts[g + 1]
-        sx = 0.0
-        sy = 0.0
-        sz = 0.0
-        st = 0.0
-        si = 0.0
-        nx = 0.0
-        ny = 0.0
-        nz = 0.0
-        nv = 0
-        for q in range(a, b):
-            i = order[q]
-            sx += points[i, 0]
-            sy += points[i, 1]
-            sz += points[i, 2]
-            st += times[i]
-            si += intensity[i]
-            if np.isfinite(normals[i, 0]) and np.isfinite(normals[i, 1]) and np.isfinite(normals[i, 2]):
-                nx += normals[i, 0]
-                ny += normals[i, 1]
-                nz += normals[i, 2]
-                nv += 1
-        m = b - a
-        out_p[g, 0] = sx / m
-        out_p[g, 1] = sy / m
-        out_p[g, 2] = sz / m
-        out_t[g] = st / m
-        out_i[g] = si / m
+        m = cnt[g]
+        out_p[g, 0] = acc[g, 0] / m
+        out_p[g, 1] = acc[g, 1] / m
+        out_p[g, 2] = acc[g, 2] / m
+        out_t[g] = acc[g, 3] / m
+        out_i[g] = acc[g, 4] / m
+        nx = acc[g, 5]
+        ny = acc[g, 6]
+        nz = acc[g, 7]
         nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if nv > 0 and nn > 1e-9:
+        if ncnt[g] > 0 and nn > 1e-9:
             out_n[g, 0] = nx / nn
             out_n[g, 1] = ny / nn
             out_n[g, 2] = nz / nn
@@ -282,6 +310,84 @@ def _voxel_reduce(points, times, normals, intensity, order, starts, out_p, out_t
             out_n[g, 0] = np.nan
             out_n[g, 1] = np.nan
             out_n[g, 2] = np.nan
+    return keys[:G], out_p, out_t, out_n, out_i
+
+
+@njit(cache=True, nogil=True)
+def _before(t, keys, a, b):
+    """Voxel a sorts before voxel b: by mean time (NaN last), then by key (x, y, z) -- a total order."""
+    ta = t[a]
+    tb = t[b]
+    na = ta != ta
+    nb = tb != tb
+    if na != nb:
+        return nb
+    if not na and ta != tb:
+        return ta < tb
+    for k in range(3):
+        if keys[a, k] != keys[b, k]:
+            return keys[a, k] < keys[b, k]
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _time_key_order(t, keys):
+    """Indices sorting the voxels by (mean time, key): natural merge sort, O(G) when nearly sorted (the
+    voxels of a time-sorted cloud come in roughly that order). Keys are distinct, so this equals the stable
+    time sort of the voxels in key order."""
+    G = t.shape[0]
+    a = np.arange(G)
+    b = np.empty(G, dtype=np.int64)
+    runs = np.empty(G + 1, dtype=np.int64)
+    nr = 0
+    i = 0
+    while i < G:  # ascending runs
+        runs[nr] = i
+        nr += 1
+        i += 1
+        while i < G and not _before(t, keys, a[i], a[i - 1]):
+            i += 1
+    runs[nr] = G
+    while nr > 1:  # merge neighbouring runs pairwise
+        m = 0
+        for q in range(0, nr, 2):
+            lo = runs[q]
+            if q + 1 >= nr:
+                for x in range(lo, G):
+                    b[x] = a[x]
+                runs[m] = lo
+                m += 1
+                continue
+            mid = runs[q + 1]
+            hi = runs[q + 2]
+            x = lo
+            y = mid
+            o = lo
+            while x < mid and y < hi:
+                if _before(t, keys, a[y], a[x]):
+                    b[o] = a[y]
+                    y += 1
+                else:
+                    b[o] = a[x]
+                    x += 1
+                o += 1
+            while x < mid:
+                b[o] = a[x]
+                x += 1
+                o += 1
+            while y < hi:
+                b[o] = a[y]
+                y += 1
+                o += 1
+            runs[m] = lo
+            m += 1
+        runs[m] = G
+        nr = m
+        a, b = b, a
+    return a
+
+
+_workspace = threading.local()  # the hash table, kept between scans per thread
 
 
 def voxel_downsample(points, times, normals, leaf, intensity=None):
@@ -290,7 +396,7 @@ def voxel_downsample(points, times, normals, leaf, intensity=None):
     One output point per occupied leaf voxel (key floor(p / leaf)): the centroid of its members,
     their mean time, and the mean of their valid normals renormalised to unit length (NaN when no
     member has a normal; the reference leaves the averaged normal unnormalised, anchors §7.8).
-    Outputs are sorted by time ascending. leaf == 0 returns time-sorted copies.
+    Outputs are sorted by time ascending (equal times by voxel key). leaf == 0 returns time-sorted copies.
     Returns (points, times, normals), plus intensity (mean per voxel) when `intensity` is given.
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
@@ -309,7 +415,7 @@ def voxel_downsample(points, times, normals, leaf, intensity=None):
     leaf = float(leaf)
     if not (leaf >= 0.0) or not math.isfinite(leaf):
         raise ValueError(f"leaf must be a finite size >= 0, got {leaf}")
-    if not np.all(np.isfinite(pts)):
+    if not np.isfinite(pts).all():
         raise ValueError("voxel_downsample needs finite points (preprocess drops the others)")
 
     if leaf == 0.0 or n == 0:
@@ -319,28 +425,14 @@ def voxel_downsample(points, times, normals, leaf, intensity=None):
             return res + (inten[o].astype(np.float32),)
         return res
 
-    keys = np.floor(pts / leaf).astype(np.int64)
-    kmin = keys.min(axis=0)
-    ext = keys.max(axis=0) - kmin + 1
-    k = keys - kmin
-    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0 ** 62:
-        packed = (k[:, 0] * ext[1] + k[:, 1]) * ext[2] + k[:, 2]
-        order = np.argsort(packed, kind="stable")
-        sk = packed[order]
-        bound = np.nonzero(sk[1:] != sk[:-1])[0] + 1
-    else:  # a cloud too large to pack in 62 bits: lexicographic sort of the three keys
-        order = np.lexsort((k[:, 2], k[:, 1], k[:, 0]))
-        sk = k[order]
-        bound = np.nonzero(np.any(sk[1:] != sk[:-1], axis=1))[0] + 1
-    starts = np.r_[0, bound, n].astype(np.int64)
-    G = starts.size - 1
-    out_p = np.empty((G, 3))
-    out_t = np.empty(G)
-    out_n = np.empty((G, 3))
-    out_i = np.empty(G)
-    _voxel_reduce(pts, t, nrm, inten if inten is not None else np.zeros(n), order.astype(np.int64),
-                  starts, out_p, out_t, out_n, out_i)
-    o = np.argsort(out_t, kind="stable")
+    size = 1 << max(4, int(2 * n - 1).bit_length())  # power of two >= 2 n
+    table = getattr(_workspace, "table", None)
+    if table is None or table.shape[0] < size:
+        table = _workspace.table = np.empty(size, dtype=np.int64)
+    table = table[:size]
+    keys, out_p, out_t, out_n, out_i = _voxel_group(pts, leaf, t, nrm, inten if inten is not None else np.zeros(n),
+                                                    table)
+    o = _time_key_order(out_t, keys)
     res = (out_p[o], out_t[o], out_n[o])
     if inten is not None:
         return res + (out_i[o].astype(np.float32),)

@@ -112,17 +112,16 @@ def _row_elevation_sin(rng, vec):
     return s
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True)
 def _fals_normals(rng, vec, half, min_valid, include_empty, sin_el, out):
     """Per valid pixel n = M^-1 b over the (2 half + 1)^2 window, normalised, facing the sensor.
 
-    M = sum v v^T and b = sum v / rho are box sums: each pixel's contribution is formed once, summed along
-    its row over the window width (rolling buffer of 2 half + 1 rows, wrapped at 360 deg), then the row sums
-    are summed over the window rows (clipped at the image edges). The counts of valid pixels and the
-    occupied rows / columns of every window come the same way from per-row bit masks. Row by row, in
-    structure-of-arrays scratch so the sums and the solve vectorise; serial (faster than the former
-    per-window prange loop on 2 cores, and much cheaper to compile).
-    sin_el (R,): mean sin(elevation) per row, used for empty pixels when include_empty.
+    M = sum v v^T and b = sum v / rho are box sums: each pixel's contribution is formed once per scan, summed
+    along its row over the window width (horizontal wrap at 360 deg) into a rolling buffer of the last
+    2 half + 1 rows, and those row sums are added over the window rows (clipped at the top / bottom edge).
+    The valid-pixel count and the occupied rows / columns of every window come the same way from per-row
+    bit masks. Serial: faster than the former per-window loop on two threads, and a third of its compile.
+    sin_el (R,): mean sin(elevation) per row, used for the empty pixels when include_empty.
     out (R, C, 3) is written for every pixel (NaN where no normal). Returns the number of valid
     pixels left without a normal.
     """
@@ -130,111 +129,124 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, sin_el, out):
     C = rng.shape[1]
     W = 2 * half + 1
     step = _TWO_PI / C
-    q = np.empty((9, C + 2 * half))  # contributions of one row: M upper triangle (6), b (3); wrapped ends
-    qm = np.empty(C + 2 * half, dtype=np.int64)  # 1 where the pixel is valid
-    H = np.empty((W, 9, C))  # row sums over the window width, for the last W rows
-    Hn = np.empty((W, C), dtype=np.int64)  # valid pixels in the row window
-    Hm = np.empty((W, C), dtype=np.int64)  # bit d set: column c - half + d valid
-    A = np.empty((9, C))
-    cnt = np.empty(C, dtype=np.int64)
-    nrow = np.empty(C, dtype=np.int64)
-    cols = np.empty(C, dtype=np.int64)
-    sol = np.empty((5, C))
+    # row sums over the window width for the last W rows: M upper triangle (6) and b (3), the number of
+    # valid pixels, and a column mask (bit d: column c - half + d valid)
+    H = np.empty((W, C, 9))
+    Hn = np.empty((W, C), dtype=np.int64)
+    Hm = np.empty((W, C), dtype=np.int64)
+    q = np.empty((C + 2 * half, 9))  # contributions of the entering row, wrapped at both ends
+    qm = np.empty(C + 2 * half, dtype=np.int64)
     slots = np.empty(W, dtype=np.int64)
     n_fail = 0
     for r in range(-half, R):
-        rn = r + half  # the row entering the buffer
+        rn = r + half  # the row whose horizontal sums enter the buffer
         if rn < R:
             slot = rn % W
-            for c in range(C):
+            for j in range(C + 2 * half):
+                c = j - half  # wrapped at 360 deg (|c| < C: no modulo needed)
+                if c < 0:
+                    c += C
+                elif c >= C:
+                    c -= C
                 rho = rng[rn, c]
-                v0 = vec[rn, c, 0]  # 0 at empty pixels
-                v1 = vec[rn, c, 1]
-                v2 = vec[rn, c, 2]
-                ok = rho > 0.0
-                inv = 1.0 / rho if ok else 0.0
-                j = c + half
-                q[0, j] = v0 * v0
-                q[1, j] = v0 * v1
-                q[2, j] = v0 * v2
-                q[3, j] = v1 * v1
-                q[4, j] = v1 * v2
-                q[5, j] = v2 * v2
-                q[6, j] = v0 * inv
-                q[7, j] = v1 * inv
-                q[8, j] = v2 * inv
-                qm[j] = 1 if ok else 0
-            if include_empty:
-                # reference "approximate" M: mean bearing of the empty pixel, b contribution 0
-                se = sin_el[rn]
-                ce = math.sqrt(max(0.0, 1.0 - se * se))
-                for c in range(C):
-                    if rng[rn, c] <= 0.0:
-                        th = c * step
-                        v0 = -ce * math.cos(th)
-                        v1 = ce * math.sin(th)
-                        v2 = se
-                        j = c + half
-                        q[0, j] = v0 * v0
-                        q[1, j] = v0 * v1
-                        q[2, j] = v0 * v2
-                        q[3, j] = v1 * v1
-                        q[4, j] = v1 * v2
-                        q[5, j] = v2 * v2
-            for d in range(half):  # horizontal wrap-around at 360 deg
-                for k in range(9):
-                    q[k, d] = q[k, C + d]
-                    q[k, C + half + d] = q[k, half + d]
-                qm[d] = qm[C + d]
-                qm[C + half + d] = qm[half + d]
-            for k in range(9):
-                for c in range(C):
-                    H[slot, k, c] = q[k, c]
-                for d in range(1, W):
-                    for c in range(C):
-                        H[slot, k, c] += q[k, c + d]
+                if rho > 0.0:
+                    v0 = vec[rn, c, 0]
+                    v1 = vec[rn, c, 1]
+                    v2 = vec[rn, c, 2]
+                    inv = 1.0 / rho
+                    q[j, 6] = v0 * inv
+                    q[j, 7] = v1 * inv
+                    q[j, 8] = v2 * inv
+                    qm[j] = 1
+                elif include_empty:
+                    # reference "approximate" M: mean bearing of the empty pixel, b contribution 0
+                    se = sin_el[rn]
+                    ce = math.sqrt(max(0.0, 1.0 - se * se))
+                    th = c * step
+                    v0 = -ce * math.cos(th)
+                    v1 = ce * math.sin(th)
+                    v2 = se
+                    q[j, 6] = 0.0
+                    q[j, 7] = 0.0
+                    q[j, 8] = 0.0
+                    qm[j] = 0
+                else:
+                    v0 = 0.0
+                    v1 = 0.0
+                    v2 = 0.0
+                    q[j, 6] = 0.0
+                    q[j, 7] = 0.0
+                    q[j, 8] = 0.0
+                    qm[j] = 0
+                q[j, 0] = v0 * v0
+                q[j, 1] = v0 * v1
+                q[j, 2] = v0 * v2
+                q[j, 3] = v1 * v1
+                q[j, 4] = v1 * v2
+                q[j, 5] = v2 * v2
             for c in range(C):
-                Hn[slot, c] = qm[c]
-                Hm[slot, c] = qm[c]
-            for d in range(1, W):
-                for c in range(C):
-                    Hn[slot, c] += qm[c + d]
-                    Hm[slot, c] |= qm[c + d] << d
+                nv = 0
+                msk = 0
+                for k in range(9):
+                    H[slot, c, k] = q[c, k]
+                if qm[c]:
+                    nv = 1
+                    msk = 1
+                for d in range(1, W):
+                    for k in range(9):
+                        H[slot, c, k] += q[c + d, k]
+                    if qm[c + d]:
+                        nv += 1
+                        msk |= 1 << d
+                Hn[slot, c] = nv
+                Hm[slot, c] = msk
         if r < 0:
             continue
-        # window sums of row r: rows r - half .. r + half clipped to the image
+        # window sums of row r: the row sums of rows r - half .. r + half clipped to the image
         r0 = max(0, r - half)
-        nr = min(R - 1, r + half) - r0 + 1
+        r1 = min(R - 1, r + half)
+        nr = r1 - r0 + 1
         for j in range(nr):
             slots[j] = (r0 + j) % W
-        s = slots[0]
-        for k in range(9):
-            for c in range(C):
-                A[k, c] = H[s, k, c]
+        s0 = slots[0]
         for c in range(C):
-            cnt[c] = Hn[s, c]
-            cols[c] = Hm[s, c]
-            nrow[c] = 1 if Hm[s, c] != 0 else 0
-        for j in range(1, nr):
-            s = slots[j]
-            for k in range(9):
-                for c in range(C):
-                    A[k, c] += H[s, k, c]
-            for c in range(C):
-                cnt[c] += Hn[s, c]
-                cols[c] |= Hm[s, c]
-                nrow[c] += 1 if Hm[s, c] != 0 else 0
-        # n~ = M^-1 b = adj(M) b / det(M); the scale is dropped by the normalisation
-        for c in range(C):
-            m00 = A[0, c]
-            m01 = A[1, c]
-            m02 = A[2, c]
-            m11 = A[3, c]
-            m12 = A[4, c]
-            m22 = A[5, c]
-            b0 = A[6, c]
-            b1 = A[7, c]
-            b2 = A[8, c]
+            out[r, c, 0] = np.nan
+            out[r, c, 1] = np.nan
+            out[r, c, 2] = np.nan
+            if rng[r, c] <= 0.0:
+                continue
+            m00 = H[s0, c, 0]
+            m01 = H[s0, c, 1]
+            m02 = H[s0, c, 2]
+            m11 = H[s0, c, 3]
+            m12 = H[s0, c, 4]
+            m22 = H[s0, c, 5]
+            b0 = H[s0, c, 6]
+            b1 = H[s0, c, 7]
+            b2 = H[s0, c, 8]
+            cnt = Hn[s0, c]
+            cols = Hm[s0, c]
+            rows = 1 if cols != 0 else 0
+            for j in range(1, nr):
+                s = slots[j]
+                m00 += H[s, c, 0]
+                m01 += H[s, c, 1]
+                m02 += H[s, c, 2]
+                m11 += H[s, c, 3]
+                m12 += H[s, c, 4]
+                m22 += H[s, c, 5]
+                b0 += H[s, c, 6]
+                b1 += H[s, c, 7]
+                b2 += H[s, c, 8]
+                cnt += Hn[s, c]
+                if Hm[s, c] != 0:
+                    rows += 1
+                    cols |= Hm[s, c]
+            # too few valid pixels, or all on one row or one column: no normal
+            if cnt < min_valid or rows < 2 or (cols & (cols - 1)) == 0:
+                n_fail += 1
+                continue
+            # n~ = M^-1 b = adj(M) b / det(M); the scale is dropped by the normalisation
             a00 = m11 * m22 - m12 * m12
             a01 = m02 * m12 - m01 * m22
             a02 = m01 * m12 - m02 * m11
@@ -243,32 +255,19 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, sin_el, out):
             a22 = m00 * m11 - m01 * m01
             det = m00 * a00 + m01 * a01 + m02 * a02
             tr = m00 + m11 + m22
+            if not (det > 1e-22 * tr * tr * tr):
+                n_fail += 1
+                continue
             n0 = a00 * b0 + a01 * b1 + a02 * b2
             n1 = a01 * b0 + a11 * b1 + a12 * b2
             n2 = a02 * b0 + a12 * b1 + a22 * b2
             nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            sol[0, c] = n0 / nn
-            sol[1, c] = n1 / nn
-            sol[2, c] = n2 / nn
-            sol[3, c] = det - 1e-22 * tr * tr * tr  # > 0: M not singular
-            sol[4, c] = nn
-        for c in range(C):
-            valid = rng[r, c] > 0.0
-            cl = cols[c]
-            nn = sol[4, c]
-            # too few valid pixels, all on one row or one column, a singular M: no normal
-            good = (valid and cnt[c] >= min_valid and nrow[c] >= 2 and (cl & (cl - 1)) != 0 and sol[3, c] > 0.0
-                    and nn > 0.0 and nn < np.inf)
-            if not good:
-                out[r, c, 0] = np.nan
-                out[r, c, 1] = np.nan
-                out[r, c, 2] = np.nan
-                if valid:
-                    n_fail += 1
+            if not (nn > 0.0) or not np.isfinite(nn):
+                n_fail += 1
                 continue
-            n0 = sol[0, c]
-            n1 = sol[1, c]
-            n2 = sol[2, c]
+            n0 /= nn
+            n1 /= nn
+            n2 /= nn
             # flip towards the sensor: n . p > 0 -> -n (p = rho v)
             if n0 * vec[r, c, 0] + n1 * vec[r, c, 1] + n2 * vec[r, c, 2] > 0.0:
                 n0 = -n0
