@@ -580,11 +580,24 @@ def _undistort_nb(points, rel_t, tt, Rs, ps, vs, aws, oms, R_LI, t_LI):
     out = np.empty((N, 3))
     Re = Rs[K - 1]
     pe = ps[K - 1]
+    k = 0
     for i in range(N):
-        k = np.searchsorted(tt, rel_t[i], side="right") - 1
-        if k < 0:
-            k = 0
-        dt = rel_t[i] - tt[k]
+        # step k: the last node with tt[k] <= t (0 before the first); a walk from the previous point's step
+        # (times are usually sorted), a binary search when the time went backwards
+        ti = rel_t[i]
+        if k > 0 and ti < tt[k]:
+            lo = 0
+            hi = k  # tt[hi] > ti
+            while hi - lo > 1:
+                mid = (lo + hi) >> 1
+                if tt[mid] <= ti:
+                    lo = mid
+                else:
+                    hi = mid
+            k = lo
+        while k + 1 < K and tt[k + 1] <= ti:
+            k += 1
+        dt = ti - tt[k]
         # body-frame point p_b = R_LI p_L + t_LI
         x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
         b0 = R_LI[0, 0] * x0 + R_LI[0, 1] * x1 + R_LI[0, 2] * x2 + t_LI[0]
