@@ -466,3 +466,16 @@ def test_storage_grows_without_losing_state():
     assert np.array_equal(np.sort(a["count"]), np.sort(b["count"]))
     oa, ob = np.argsort(a["id"]), np.argsort(b["id"])
     np.testing.assert_allclose(a["cov6"][oa], b["cov6"][ob], rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize("n", [1, 2, 31, 32, 33, 1000, 5821])
+def test_insertion_order_sort_is_stable_lexicographic(n):
+    """The map's insertion-order sort equals numpy's stable lexicographic sort by (root key, trace, index)."""
+    from loglio2_ros.core.voxel_map_kernels import _merge_sort_by
+    rng = np.random.default_rng(n)
+    k1 = np.repeat(rng.integers(0, 40, n // 3 + 1), 3)[:n].astype(np.int64)  # short runs, many ties
+    k2 = rng.integers(0, 4, n).astype(np.float64)
+    order = rng.permutation(n).astype(np.int64)
+    expect = order[np.lexsort((np.arange(n), k2, k1))]
+    _merge_sort_by(k1.copy(), k2.copy(), order, n)
+    assert np.array_equal(order, expect)

@@ -349,7 +349,19 @@ def _merge_sort_by(k1, k2, order, n):
     b_i = np.empty(n, dtype=np.int64)
     b_1 = np.empty(n, dtype=np.int64)
     b_2 = np.empty(n)
-    width = 1
+    width = 32  # insertion sort of 32-runs first (the scan order leaves keys in short runs), then merges
+    for lo in range(0, n, width):
+        for j in range(lo + 1, min(lo + width, n)):
+            ti, t1, t2 = a_i[j], a_1[j], a_2[j]
+            m = j - 1
+            while m >= lo and (t1 < a_1[m] or (t1 == a_1[m] and t2 < a_2[m])):
+                a_i[m + 1] = a_i[m]
+                a_1[m + 1] = a_1[m]
+                a_2[m + 1] = a_2[m]
+                m -= 1
+            a_i[m + 1] = ti
+            a_1[m + 1] = t1
+            a_2[m + 1] = t2
     while width < n:
         lo = 0
         while lo < n:
