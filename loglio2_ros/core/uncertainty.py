@@ -34,10 +34,31 @@ from .so3 import skew
 log = logging.getLogger(__name__)
 
 COS_INCIDENT_MIN = np.cos(np.deg2rad(75.0))  # the reference's incident_cos_min (alpha clamped at 75 deg)
-# Points per block (each block has its own scratch; rows are independent). The two per-point kernels run
-# serially: parallel=True measured 0.23 vs 0.27 ms (point_covariance) and 0.41 vs 0.40 ms (world_covariance)
-# for a 5.7k-point scan on 2 cores, while costing about 3 s more of cold JIT compile (issue 8).
-_BLOCK = 256
+# The per-point kernels run serially: parallel=True measured 0.23 vs 0.27 ms (point_covariance) and 0.41 vs
+# 0.40 ms (world_covariance) for a 5.7k-point scan on 2 cores, while costing about 3 s more of cold JIT compile.
+
+
+@njit(cache=True, nogil=True)
+def _surface_variances(r0, r1, r2, d, sigma_omega, n0, n1, n2, m0, m1, m2, roughness_eta, incident_scale,
+                       incident_max):
+    """(s_in, s_o): the incidence variance along the unit ray r (eq. (3), scaled and clamped) and the roughness
+    variance (eq. (4)) for the plane normal n and the point normal m (NaN components: that term is 0)."""
+    if not (np.isfinite(n0) and np.isfinite(n1) and np.isfinite(n2)):
+        return 0.0, 0.0
+    nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if nn == 0.0:
+        return 0.0, 0.0
+    c = abs(r0 * n0 + r1 * n1 + r2 * n2) / nn
+    c = min(1.0, max(c, COS_INCIDENT_MIN))
+    tan2 = (1.0 - c * c) / (c * c)
+    s_in = min(incident_max, incident_scale * d * d * sigma_omega * sigma_omega * tan2)  # eq. (3) squared
+    s_o = 0.0
+    if roughness_eta > 0.0 and np.isfinite(m0) and np.isfinite(m1) and np.isfinite(m2):
+        pn = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        if pn > 0.0:
+            cb = (m0 * n0 + m1 * n1 + m2 * n2) / (pn * nn)
+            s_o = roughness_eta * max(0.0, 1.0 - cb * cb)  # eq. (4): sigma_o^2 = eta sin^2(beta)
+    return s_in, s_o
 
 
 @njit(cache=True, nogil=True)
@@ -51,59 +72,50 @@ def surface_covariance_nb(ray, d, sigma_omega, plane_normal, point_normal, rough
     and   eta sin^2(beta) I                                             (eq. (4), variance convention).
     For the voxel map: the reference adds these against the current plane normal once n >= n_min.
     """
-    if not (np.isfinite(plane_normal[0]) and np.isfinite(plane_normal[1]) and np.isfinite(plane_normal[2])):
-        return
-    nn = np.sqrt(plane_normal[0] ** 2 + plane_normal[1] ** 2 + plane_normal[2] ** 2)
-    if nn == 0.0:
-        return
-    c = abs(ray[0] * plane_normal[0] + ray[1] * plane_normal[1] + ray[2] * plane_normal[2]) / nn
-    c = min(1.0, max(c, COS_INCIDENT_MIN))
-    tan2 = (1.0 - c * c) / (c * c)
-    s_in = d * d * sigma_omega * sigma_omega * tan2  # eq. (3) squared
-    s_in = min(incident_max, incident_scale * s_in)
+    s_in, s_o = _surface_variances(ray[0], ray[1], ray[2], d, sigma_omega, plane_normal[0], plane_normal[1],
+                                   plane_normal[2], point_normal[0], point_normal[1], point_normal[2],
+                                   roughness_eta, incident_scale, incident_max)
     for a in range(3):
         for b in range(3):
             out[a, b] += s_in * ray[a] * ray[b]
-    if roughness_eta > 0.0 and np.isfinite(point_normal[0]) and np.isfinite(point_normal[1]) \
-            and np.isfinite(point_normal[2]):
-        pn = np.sqrt(point_normal[0] ** 2 + point_normal[1] ** 2 + point_normal[2] ** 2)
-        if pn > 0.0:
-            cb = (point_normal[0] * plane_normal[0] + point_normal[1] * plane_normal[1]
-                  + point_normal[2] * plane_normal[2]) / (pn * nn)
-            s_o = roughness_eta * max(0.0, 1.0 - cb * cb)  # eq. (4): sigma_o^2 = eta sin^2(beta)
-            for a in range(3):
-                out[a, a] += s_o
+        out[a, a] += s_o
 
 
 @njit(cache=True, nogil=True)
 def _point_covariance_nb(points, sigma_d, sigma_omega, plane_normals, point_normals, roughness_eta,
                          incident_scale, incident_max):
     n = points.shape[0]
-    out = np.zeros((n, 3, 3))
+    out = np.empty((n, 3, 3))
     has_plane = plane_normals.shape[0] > 0
     has_pn = point_normals.shape[0] > 0
     sd2 = sigma_d * sigma_d
     sw2 = sigma_omega * sigma_omega
-    for blk in range((n + _BLOCK - 1) // _BLOCK):
-        nan3 = np.full(3, np.nan)
-        ray = np.empty(3)
-        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
-            d = np.sqrt(points[i, 0] ** 2 + points[i, 1] ** 2 + points[i, 2] ** 2)
-            if d == 0.0:  # no ray: isotropic range noise only
-                for a in range(3):
-                    out[i, a, a] = sd2
-                continue
-            for a in range(3):
-                ray[a] = points[i, a] / d
-            sphi2 = d * d * sw2  # sigma_phi = d sigma_omega
+    ray = np.empty(3)
+    for i in range(n):
+        d = np.sqrt(points[i, 0] ** 2 + points[i, 1] ** 2 + points[i, 2] ** 2)
+        if d == 0.0:  # no ray: isotropic range noise only
             for a in range(3):
                 for b in range(3):
-                    vv = ray[a] * ray[b]
-                    out[i, a, b] = sd2 * vv + sphi2 * ((1.0 if a == b else 0.0) - vv)  # eq. (5), first two terms
-            if has_plane:
-                surface_covariance_nb(ray, d, sigma_omega, plane_normals[i],
-                                      point_normals[i] if has_pn else nan3,
-                                      roughness_eta, incident_scale, incident_max, out[i])
+                    out[i, a, b] = sd2 if a == b else 0.0
+            continue
+        for a in range(3):
+            ray[a] = points[i, a] / d
+        sphi2 = d * d * sw2  # sigma_phi = d sigma_omega
+        s_in = 0.0
+        s_o = 0.0
+        if has_plane:
+            m0 = m1 = m2 = np.nan
+            if has_pn:
+                m0, m1, m2 = point_normals[i, 0], point_normals[i, 1], point_normals[i, 2]
+            s_in, s_o = _surface_variances(ray[0], ray[1], ray[2], d, sigma_omega, plane_normals[i, 0],
+                                           plane_normals[i, 1], plane_normals[i, 2], m0, m1, m2, roughness_eta,
+                                           incident_scale, incident_max)
+        # eq. (5): (sigma_d^2 + s_in) v v^T + sigma_phi^2 (I - v v^T) + sigma_o^2 I
+        ar = sd2 + s_in - sphi2
+        di = sphi2 + s_o
+        for a in range(3):
+            for b in range(3):
+                out[i, a, b] = ar * ray[a] * ray[b] + (di if a == b else 0.0)
     return out
 
 
@@ -206,47 +218,93 @@ def _skew_into(v, K):
 
 
 @njit(cache=True, nogil=True)
+def _sym_sandwich(A, S, o):
+    """o (6,) pairs 00 01 02 11 12 22 += upper triangle of A S A^T for a 3x3 A and a symmetric 3x3 S."""
+    t00 = A[0, 0] * S[0, 0] + A[0, 1] * S[1, 0] + A[0, 2] * S[2, 0]
+    t01 = A[0, 0] * S[0, 1] + A[0, 1] * S[1, 1] + A[0, 2] * S[2, 1]
+    t02 = A[0, 0] * S[0, 2] + A[0, 1] * S[1, 2] + A[0, 2] * S[2, 2]
+    t10 = A[1, 0] * S[0, 0] + A[1, 1] * S[1, 0] + A[1, 2] * S[2, 0]
+    t11 = A[1, 0] * S[0, 1] + A[1, 1] * S[1, 1] + A[1, 2] * S[2, 1]
+    t12 = A[1, 0] * S[0, 2] + A[1, 1] * S[1, 2] + A[1, 2] * S[2, 2]
+    t20 = A[2, 0] * S[0, 0] + A[2, 1] * S[1, 0] + A[2, 2] * S[2, 0]
+    t21 = A[2, 0] * S[0, 1] + A[2, 1] * S[1, 1] + A[2, 2] * S[2, 1]
+    t22 = A[2, 0] * S[0, 2] + A[2, 1] * S[1, 2] + A[2, 2] * S[2, 2]
+    o[0] += t00 * A[0, 0] + t01 * A[0, 1] + t02 * A[0, 2]
+    o[1] += t00 * A[1, 0] + t01 * A[1, 1] + t02 * A[1, 2]
+    o[2] += t00 * A[2, 0] + t01 * A[2, 1] + t02 * A[2, 2]
+    o[3] += t10 * A[1, 0] + t11 * A[1, 1] + t12 * A[1, 2]
+    o[4] += t10 * A[2, 0] + t11 * A[2, 1] + t12 * A[2, 2]
+    o[5] += t20 * A[2, 0] + t21 * A[2, 1] + t22 * A[2, 2]
+
+
+@njit(cache=True, nogil=True)
 def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_pos_LI, bug):
     # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
     # computed as R_wl (Sigma_L + [p_L]x P_RLI [p_L]x^T) R_wl^T + R P_tLI R^T + [R p_b]x (R P_R R^T) [R p_b]x^T + P_p
+    # (symmetric: the upper triangle, mirrored)
     n = points_l.shape[0]
     out = np.empty((n, 3, 3))
     R_wl = R @ R_LI
-    P_rot_w = R @ P_rot @ R.T
+    M = R @ P_rot @ R.T
     base = R @ P_pos_LI @ R.T + P_pos
+    Rt = R @ t_LI
     has_ext = np.any(P_rot_LI != 0.0)
-    for blk in range((n + _BLOCK - 1) // _BLOCK):
-        K = np.empty((3, 3))
-        S = np.empty((3, 3))
-        pl = np.empty(3)
-        pw = np.empty(3)
-        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
+    K = np.empty((3, 3))
+    S = np.empty((3, 3))
+    pl = np.empty(3)
+    o = np.empty(6)
+    m00, m01, m02, m11, m12, m22 = M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2]
+    for i in range(n):
+        for a in range(3):
+            pl[a] = points_l[i, a]
+        if bug:  # reference: prepareMapping passes the world point as p_L
+            pb0 = R_LI @ points_l[i] + t_LI
+            pw0 = R @ pb0 + p
             for a in range(3):
-                pl[a] = points_l[i, a]
-            if bug:  # reference: prepareMapping passes the world point as p_L
-                pb0 = R_LI @ points_l[i] + t_LI
-                pw0 = R @ pb0 + p
-                for a in range(3):
-                    pl[a] = pw0[a]
-            for a in range(3):  # R p_b = R_wl p_L + R t_LI
-                acc = 0.0
-                for b in range(3):
-                    acc += R_wl[a, b] * pl[b] + R[a, b] * t_LI[b]
-                pw[a] = acc
-            for a in range(3):
-                for b in range(3):
-                    S[a, b] = covs_l[i, a, b]
-            if has_ext:
-                _skew_into(pl, K)
-                _sandwich_add(K, P_rot_LI, S)
-            o = out[i]
-            for a in range(3):
-                for b in range(3):
-                    o[a, b] = base[a, b]
-            _sandwich_add(R_wl, S, o)
-            _skew_into(pw, K)
-            _sandwich_add(K, P_rot_w, o)
+                pl[a] = pw0[a]
+        # w = R p_b = R_wl p_L + R t_LI
+        w0 = R_wl[0, 0] * pl[0] + R_wl[0, 1] * pl[1] + R_wl[0, 2] * pl[2] + Rt[0]
+        w1 = R_wl[1, 0] * pl[0] + R_wl[1, 1] * pl[1] + R_wl[1, 2] * pl[2] + Rt[1]
+        w2 = R_wl[2, 0] * pl[0] + R_wl[2, 1] * pl[1] + R_wl[2, 2] * pl[2] + Rt[2]
+        for a in range(3):
+            for b in range(3):
+                S[a, b] = 0.5 * (covs_l[i, a, b] + covs_l[i, b, a])
+        if has_ext:
+            _skew_into(pl, K)
+            _sandwich_add(K, P_rot_LI, S)
+        o[0] = base[0, 0]
+        o[1] = base[0, 1]
+        o[2] = base[0, 2]
+        o[3] = base[1, 1]
+        o[4] = base[1, 2]
+        o[5] = base[2, 2]
+        _sym_sandwich(R_wl, S, o)
+        # [w]x M [w]x^T, rows of [w]x: (0, -w2, w1), (w2, 0, -w0), (-w1, w0, 0)
+        r00 = -w2 * m01 + w1 * m02
+        r01 = -w2 * m11 + w1 * m12
+        r02 = -w2 * m12 + w1 * m22
+        r10 = w2 * m00 - w0 * m02
+        r11 = w2 * m01 - w0 * m12
+        r12 = w2 * m02 - w0 * m22
+        r20 = -w1 * m00 + w0 * m01
+        r21 = -w1 * m01 + w0 * m11
+        r22 = -w1 * m02 + w0 * m12
+        o[0] += -r01 * w2 + r02 * w1
+        o[1] += r00 * w2 - r02 * w0
+        o[2] += -r00 * w1 + r01 * w0
+        o[3] += r10 * w2 - r12 * w0
+        o[4] += -r10 * w1 + r11 * w0
+        o[5] += -r20 * w1 + r21 * w0
+        out[i, 0, 0] = o[0]
+        out[i, 0, 1] = o[1]
+        out[i, 1, 0] = o[1]
+        out[i, 0, 2] = o[2]
+        out[i, 2, 0] = o[2]
+        out[i, 1, 1] = o[3]
+        out[i, 1, 2] = o[4]
+        out[i, 2, 1] = o[4]
+        out[i, 2, 2] = o[5]
     return out
 
 
