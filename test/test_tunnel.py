@@ -1,12 +1,16 @@
-"""Near-degenerate tunnel (issue 5 target, issue 7 item 5): degeneracy handling of the iEKF.
+"""Near-degenerate tunnel (issue 5 target, issue 7 item 5): degeneracy handling of the iEKF and the pipeline.
 
-The long 60 s accuracy target is not met yet (see the report of this piece); these tests pin what is known.
+Pinned here: the Schmidt freeze of the weak axis, the zero-velocity updates of the initial rest, the rows
+aligned with a weak axis (degeneracy-aware point selection) that keep their information there, the feature
+map's local planes, and a tunnel ATE bound.
 """
 import dataclasses
 
 import numpy as np
+import pytest
 
-from loglio2_ros.core import ieskf
+from loglio2_ros.core import ieskf, so3
+from loglio2_ros.core.ieskf import State
 
 
 def _rows(rng, m=400):
@@ -33,6 +37,134 @@ def test_align_limits_match_no_suppression_and_truncation():
     assert abs(w @ A1 @ w) < 1e-9 * np.abs(A).max() and abs(w @ b1) < 1e-9 * np.abs(b).max()
 
 
+def _prior(rng):
+    prior = State(so3.exp(np.array([0.1, -0.2, 0.9])), np.array([1.0, 2.0, 0.3]), np.array([4.0, 0.1, 0.0]),
+                  np.array([0.01, 0.0, -0.01]), np.array([0.02, 0.05, 0.0]), np.array([0.05, -0.02, -9.81]))
+    L = rng.normal(size=(18, 18))
+    s = np.r_[np.full(3, 0.1), np.full(3, 0.01), np.full(3, 0.3), np.full(3, 0.003), np.full(3, 0.03),
+              np.full(3, 0.01)]
+    P = s[:, None] * (L @ L.T / 18 + 0.05 * np.eye(18)) * s[None, :]
+    P[0, 0] += 1.0  # a large variance along the axis, as after seconds of IMU-only prediction
+    return prior, P
+
+
+def test_zero_velocity_update_is_the_dense_kalman_step():
+    """ZUPT = one linear Kalman step with H = [0 0 I 0 0 0]: state and Joseph-form covariance from dense
+    matrices; the correction reaches g and b_a through the cross-covariances."""
+    rng = np.random.default_rng(5)
+    prior, P = _prior(rng)
+    sigma = 0.01
+    x, P1 = ieskf.zero_velocity_update(prior, P, sigma)
+    H = np.zeros((3, 18))
+    H[:, 6:9] = np.eye(3)
+    Rm = sigma ** 2 * np.eye(3)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + Rm)
+    dx = K @ (np.zeros(3) - prior.v)
+    I_KH = np.eye(18) - K @ H
+    P_d = I_KH @ P @ I_KH.T + K @ Rm @ K.T
+    assert np.abs(x.boxminus(prior) - dx).max() < 1e-12
+    assert np.abs(P1 - P_d).max() < 1e-12 * np.abs(P).max()
+    assert np.abs(x.v).max() < 0.01 and np.abs(x.g - prior.g).max() > 1e-4  # v pulled to 0, g corrected
+    assert np.linalg.eigvalsh(P1).min() > 0
+    with pytest.raises(ValueError):
+        ieskf.zero_velocity_update(prior, P, 0.0)
+
+
+def _axis_problem(rng, n_aligned):
+    """Grazing rows with nothing along world x (biased), plus n_aligned rows along x (an end face)."""
+    prior, P = _prior(rng)
+    m = 300
+    H = rng.normal(size=(m + n_aligned, 6))
+    H[:m, 0] = 0.0
+    H[m:, 0] = 1.0
+    H[m:, 1:3] = 0.1 * rng.normal(size=(n_aligned, 2))
+    r_inv = np.full(m + n_aligned, 1.0 / 0.02 ** 2)
+    z0 = 0.02 * rng.normal(size=m + n_aligned)
+    z0[m:] += 0.3  # the end face says: 0.3 m further along x than the prediction
+    aligned = np.zeros(m + n_aligned, dtype=bool)
+    aligned[m:] = True
+
+    def fn(x, flag=True):
+        z = z0 - H @ x.boxminus(prior)[:6]
+        return (H, z, r_inv, aligned) if flag else (H, z, r_inv)
+    return prior, P, H, r_inv, z0, aligned, fn
+
+
+def test_aligned_rows_keep_their_information_along_the_weak_axis():
+    """Rows flagged as aligned with the weak axis constrain it: the update is the dense Kalman step of all
+    rows (grazing rows carry nothing along x here), nothing is frozen. Unflagged, the same rows are part of
+    the weak information and the axis is frozen at the prediction."""
+    rng = np.random.default_rng(7)
+    prior, P, H, r_inv, z0, aligned, fn = _axis_problem(rng, n_aligned=8)
+    x1, P1, info = ieskf.iterated_update(prior, P, fn, max_iter=1, suppress_ratio=0.05)
+    assert info["n_aligned_rows"] == 8 and info["n_frozen"] == 0 and info["n_suppressed"] == 1
+    assert info["degenerate"] and np.allclose(np.abs(info["weak_axes"]), [[1.0, 0.0, 0.0]], atol=1e-9)
+    H18 = np.zeros((H.shape[0], 18))
+    H18[:, :6] = H
+    K = P @ H18.T @ np.linalg.inv(H18 @ P @ H18.T + np.diag(1.0 / r_inv))
+    x_d = prior.boxplus(K @ z0)
+    assert np.abs(x1.boxminus(x_d)).max() < 1e-9
+    assert abs((x1.p[0] - prior.p[0]) - 0.3) < 0.03  # the end face moved the axis
+    assert P1[0, 0] < 0.01 * P[0, 0]
+    # the same rows without the flag: the axis (p_x, v_x, b_a along R^T x) stays at the prediction
+    x0, P0, info0 = ieskf.iterated_update(prior, P, lambda x: fn(x, flag=False), max_iter=1, suppress_ratio=0.05)
+    a = info0["weak_axes"][0]
+    assert info0["n_frozen"] == 3 and abs(abs(a[0]) - 1.0) < 1e-3
+    assert abs((x0.p - prior.p) @ a) < 1e-10 and abs((x0.v - prior.v) @ a) < 1e-10 and abs(x0.p[0] - prior.p[0]) < 1e-6
+
+
+def test_too_few_aligned_rows_freeze_the_axis():
+    """Below min_aligned flagged rows the update is that without the flags (the axis frozen)."""
+    rng = np.random.default_rng(8)
+    prior, P, _, _, _, _, fn = _axis_problem(rng, n_aligned=2)
+    x, _, info = ieskf.iterated_update(prior, P, fn, max_iter=2, suppress_ratio=0.01, min_aligned=3)
+    xu, _, _ = ieskf.iterated_update(prior, P, lambda x: fn(x, flag=False), max_iter=2, suppress_ratio=0.01)
+    assert info["n_frozen"] == 3 and np.abs(x.boxminus(xu)).max() < 1e-12 and abs(x.p[0] - prior.p[0]) < 1e-4
+    x3, _, info3 = ieskf.iterated_update(prior, P, fn, max_iter=2, suppress_ratio=0.01, min_aligned=2)
+    assert info3["n_frozen"] == 0 and x3.p[0] - prior.p[0] > 0.1  # two rows are enough when allowed
+
+
+def test_weak_position_axes_of_a_corridor():
+    rng = np.random.default_rng(9)
+    H, _, r = _rows(rng)
+    H[:5, 0] = 1e-3
+    A = H.T @ (r[:, None] * H)
+    ax = ieskf.weak_position_axes(A, 1e-2)
+    assert ax.shape == (1, 3) and abs(abs(ax[0, 0]) - 1.0) < 1e-3
+    assert ieskf.weak_position_axes(np.eye(6), 1e-2).shape == (0, 3)
+
+
+def test_axis_feature_planes_against_brute_force():
+    """Local planes of the feature map: an end face (thin, along the axis' normal) gives the plane of a
+    brute-force PCA of its neighbours, and the residual of a point off it; a query whose normal disagrees
+    (a wall) gets none."""
+    from loglio2_ros.core.odometry import FEATURE_RADIUS, _AxisFeatures
+
+    rng = np.random.default_rng(11)
+    n = 400
+    face = np.c_[12.0 + 0.005 * rng.normal(size=n), rng.uniform(3.85, 4.0, n), rng.uniform(0.6, 2.2, n)]
+    nrm = np.tile([-1.0, 0.0, 0.0], (n, 1)) + 0.05 * rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    fm = _AxisFeatures()
+    fm.add(face, nrm, np.zeros(3), 100.0)
+    q = np.array([[12.07, 3.92, 1.4], [12.0, 3.9, 1.0], [12.0, 3.95, 1.8]])
+    nq = np.array([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    valid, normal, center, var = fm.associate(q, nq)
+    assert valid.tolist() == [True, True, False]
+    for i in (0, 1):
+        d = np.linalg.norm(face - q[i], axis=1)
+        nb = np.argsort(d)[:20]
+        nb = nb[d[nb] <= FEATURE_RADIUS]
+        c = face[nb].mean(axis=0)
+        u = np.linalg.eigh(np.cov((face[nb] - c).T, bias=True))[1][:, 0]
+        u *= np.sign(u @ nq[i])
+        assert np.abs(center[i] - c).max() < 1e-9 and np.abs(normal[i] - u).max() < 1e-6
+        assert 0.0 < var[i] < 1e-4
+    assert abs(normal[0] @ (q[0] - center[0]) + 0.07) < 0.01  # 7 cm behind the face (normal -x)
+    fm.add(np.zeros((0, 3)), np.zeros((0, 3)), np.array([200.0, 0.0, 0.0]), 100.0)  # out of range: pruned
+    assert len(fm) == 0
+
+
 def test_static_identical_scans_do_not_drift():
     """A static sensor seeing the same tunnel scan 15 times stays put: with the weak axis left to the prediction
     (Schmidt update) nothing moves p/v along it (it drifted 0.45-0.85 m in 1.5 s before)."""
@@ -49,3 +181,23 @@ def test_static_identical_scans_do_not_drift():
     p = np.array([r.p for r in res])
     assert np.isfinite(p).all() and pipe.counters["degenerate_scans"] > 0
     assert np.abs(p - p[0]).max() < 0.05
+
+
+def test_tunnel_20s_stays_on_the_axis():
+    """20 s in the simulated tunnel (seed 3, unseen by the tuning; hdl32): the axis is pinned by the end faces
+    of the wall cabinets (rows aligned with the weak axis) and the initial rest (zero-velocity updates).
+    Measured 0.035 m ATE (max 0.06); zero-velocity updates alone 0.27 m, the Schmidt freeze alone 0.79 m."""
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.sim import generate
+
+    rec = generate("tunnel", seed=3, duration=20.0, lidar="hdl32")
+    pipe, res, _ = run_pipeline_on_recording(rec, Config.from_flat(rec.params))
+    m = ate_of(res, rec.gt)
+    print("tunnel 20 s ATE", m["ate_rmse_m"], "max", m["ate_max_m"], dict(pipe.counters))
+    p = np.array([r.p for r in res])
+    assert np.isfinite(p).all() and pipe.counters["resets"] == 0 and m["coverage"] > 0.95
+    assert pipe.counters["degenerate_scans"] > 0.8 * len(res)  # reported: it is a degenerate recording
+    assert pipe.counters["axis_feature_rows"] > 0 and pipe.counters["zero_velocity_updates"] > 5
+    assert np.linalg.norm(p[-1] - p[0]) > 50.0  # it really drives
+    assert m["ate_rmse_m"] < 0.2
