@@ -308,12 +308,12 @@ def _select(a, n, k):
     return a[k]
 
 
-@njit(cache=True, nogil=True)
-def _median25(a):
-    """Median of a[0:25]: a 99-comparator median network (Paeth / Devillard "opt_med25"),
-    branchless min/max; verified exhaustively with the 0-1 principle when written."""
-    p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12 = (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12])
-    p13, p14, p15, p16, p17, p18, p19, p20, p21, p22, p23, p24 = (a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24])
+@njit(cache=True, nogil=True, inline="always")
+def _med25(p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15, p16, p17, p18, p19, p20, p21,
+           p22, p23, p24):
+    """Median of 25 values: a 99-comparator median network (Paeth / Devillard "opt_med25"),
+    branchless min/max; verified exhaustively with the 0-1 principle when written. Scalars in, so a
+    loop over lanes that calls it is vectorised by LLVM (see `_median_rows`)."""
     p0, p1 = min(p0, p1), max(p0, p1)
     p3, p4 = min(p3, p4), max(p3, p4)
     p2, p4 = min(p2, p4), max(p2, p4)
@@ -417,6 +417,22 @@ def _median25(a):
 
 
 @njit(cache=True, nogil=True)
+def _median25(a):
+    """Median of a[0:25] (`_med25`)."""
+    return _med25(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
+                  a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24])
+
+
+@njit(cache=True, nogil=True)
+def _median_rows(V, n, med):
+    """med[l] = median of V[0:25, l] for l < n: one lane per column, vectorised (4 lanes per AVX2 op)."""
+    for l in range(n):
+        med[l] = _med25(V[0, l], V[1, l], V[2, l], V[3, l], V[4, l], V[5, l], V[6, l], V[7, l], V[8, l], V[9, l],
+                        V[10, l], V[11, l], V[12, l], V[13, l], V[14, l], V[15, l], V[16, l], V[17, l], V[18, l],
+                        V[19, l], V[20, l], V[21, l], V[22, l], V[23, l], V[24, l])
+
+
+@njit(cache=True, nogil=True)
 def _median_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
     """Median normal of pixel (r, c) into out[i] (see `_median_filter`)."""
     R = nrm.shape[0]
@@ -497,31 +513,103 @@ def _median_filter(nrm, half, out):
             _median_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
 
 
-_MEDIAN_BLOCK = 512
+_MEDIAN_BLOCK = 512  # points per parallel block
+_LANE_POINTS = 64  # points per vectorised median batch: V (25, 3 x 64) float64 = 38 KB stays in L1
+_PAD = 2  # NaN rows above and below the normal image given to `_median_gather`
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _median_gather(nrm, half, pix, out):
-    """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
-    `_median_filter` followed by `_gather`, without filtering pixels no kept point uses.
-    Blocks of points run in parallel, each with its own buffers (independent writes)."""
-    C = nrm.shape[1]
+@njit(cache=True, nogil=True)
+def _median_block(nrmp, half, pix, i0, i1, out):
+    """`_median_gather` for the points i0 <= i < i1.
+
+    5 x 5 windows go through the median network together, one lane per (point, channel)
+    (`_median_rows`, vectorised). Each window is gathered into its 25 fixed slots without branches: a
+    valid normal as it is, an empty pixel (the NaN rows of nrmp beyond the image edge included) as -2 and
+    +2 in turn, and when their number is odd the last one becomes the centre. That is the multiset of
+    `_median_one` (valid normals, the centre twice when their number is even, equal numbers of -2 / +2
+    outside [-1, 1]), so the medians are identical. Other window sizes take `_median_one`."""
+    C = nrmp.shape[1]
     w = 2 * half + 1
-    N = pix.shape[0]
-    n_blocks = (N + _MEDIAN_BLOCK - 1) // _MEDIAN_BLOCK
-    for blk in prange(n_blocks):
-        buf0 = np.empty(w * w)
-        buf1 = np.empty(w * w)
-        buf2 = np.empty(w * w)
-        for i in range(blk * _MEDIAN_BLOCK, min(N, (blk + 1) * _MEDIAN_BLOCK)):
+    buf0 = np.empty(w * w)
+    buf1 = np.empty(w * w)
+    buf2 = np.empty(w * w)
+    flat = nrmp.reshape(nrmp.shape[0] * C * 3)
+    V = np.empty((25, 3 * _LANE_POINTS))
+    med = np.empty(3 * _LANE_POINTS)
+    slot = np.empty(_LANE_POINTS, dtype=np.int64)
+    cols = np.empty(5, dtype=np.int64)
+    nf = 0
+    for i in range(i0, i1 + 1):
+        if i < i1:
             p = pix[i]
-            if p < 0:
+            if p < 0 or not np.isfinite(flat[3 * (p + _PAD * C)]):
                 out[i, 0] = np.nan
                 out[i, 1] = np.nan
                 out[i, 2] = np.nan
-            else:
-                r = p // C
-                _median_one(nrm, r, p - r * C, half, buf0, buf1, buf2, out, i)
+                continue
+            r = p // C
+            c = p - r * C
+            if half != 2:
+                _median_one(nrmp, r + _PAD, c, half, buf0, buf1, buf2, out, i)
+                continue
+            for d in range(5):
+                cc = c - 2 + d
+                if cc < 0:
+                    cc += C
+                elif cc >= C:
+                    cc -= C
+                cols[d] = 3 * cc
+            j = 3 * nf
+            pv = -2.0
+            last = 0
+            for dr in range(5):
+                q0 = 3 * (r + _PAD - 2 + dr) * C
+                for d in range(5):
+                    k = 5 * dr + d
+                    q = q0 + cols[d]
+                    x = flat[q]
+                    ok = np.isfinite(x)
+                    V[k, j] = x if ok else pv
+                    V[k, j + 1] = flat[q + 1] if ok else pv
+                    V[k, j + 2] = flat[q + 2] if ok else pv
+                    last = k if not ok else last
+                    pv = pv if ok else -pv
+            if pv > 0.0:  # odd number of empty pixels: the last one counts the centre again
+                q = 3 * (p + _PAD * C)
+                V[last, j] = flat[q]
+                V[last, j + 1] = flat[q + 1]
+                V[last, j + 2] = flat[q + 2]
+            slot[nf] = i
+            nf += 1
+        if nf == _LANE_POINTS or (i == i1 and nf > 0):
+            _median_rows(V, 3 * nf, med)
+            for j in range(nf):
+                m0 = med[3 * j]
+                m1 = med[3 * j + 1]
+                m2 = med[3 * j + 2]
+                o = slot[j]
+                s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+                if s < 1e-6:
+                    out[o, 0] = np.nan
+                    out[o, 1] = np.nan
+                    out[o, 2] = np.nan
+                else:
+                    out[o, 0] = m0 / s
+                    out[o, 1] = m1 / s
+                    out[o, 2] = m2 / s
+            nf = 0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _median_gather(nrmp, half, pix, out):
+    """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
+    `_median_filter` followed by `_gather`, without filtering pixels no kept point uses.
+    nrmp (R + 2 _PAD, C, 3): the normal image between _PAD NaN rows above and below.
+    Blocks of points run in parallel (`_median_block`, independent writes)."""
+    N = pix.shape[0]
+    n_blocks = (N + _MEDIAN_BLOCK - 1) // _MEDIAN_BLOCK
+    for blk in prange(n_blocks):
+        _median_block(nrmp, half, pix, blk * _MEDIAN_BLOCK, min(N, (blk + 1) * _MEDIAN_BLOCK), out)
 
 
 @njit(cache=True, nogil=True)
@@ -583,14 +671,17 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
     vec = np.zeros((n_rings, n_cols, 3))
     pix = np.empty(pts.shape[0], dtype=np.int64)
     n_bad = _build_image(pts, rg, n_rings, n_cols, rng, vec, pix)
-    nrm = np.empty((n_rings, n_cols, 3))
+    nrmp = np.empty((n_rings + 2 * _PAD, n_cols, 3))
+    nrmp[:_PAD] = np.nan
+    nrmp[n_rings + _PAD:] = np.nan
+    nrm = nrmp[_PAD:n_rings + _PAD]  # contiguous view: the image between NaN rows
     sin_el = _row_elevation_sin(rng, vec) if include_empty else np.zeros(n_rings)
     n_fail = _fals_normals(rng, vec, window // 2, min_valid, bool(include_empty), sin_el, nrm)
     if select is not None:
         pix = np.ascontiguousarray(pix[np.asarray(select, dtype=np.int64)])
     out = np.empty((pix.shape[0], 3))
     if median > 1:
-        _median_gather(nrm, median // 2, pix, out)
+        _median_gather(nrmp, median // 2, pix, out)
     else:
         _gather(nrm, pix, out)
     if return_info:
