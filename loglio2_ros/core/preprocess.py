@@ -150,57 +150,93 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     else:
         ring = ring_.copy()
     has_time = time_ is not None
-    keep = np.empty(n, dtype=np.bool_)
+    sel = np.empty(n, dtype=np.int64)
     max2 = float(max_range) ** 2 if math.isfinite(float(max_range)) else math.inf
     # one pass: non-finite -> ring -1; bad ring -> ring -1; blind / far; every k-th per ring
     (counters["nan_points"], counters["bad_ring_points"], counters["blind_points"], counters["far_points"],
-     counters["filtered_points"], tmin, tmax) = _filter_chain(
+     counters["filtered_points"], tmin, tmax, n_sel) = _filter_chain(
         pts, time_ if has_time else np.zeros(0), has_time, ring, n_rings, blind * blind, max2,
-        point_filter_num, keep)
+        point_filter_num, sel)
     if counters["bad_ring_points"] and ring_ is not None:
         _warn_once("bad_ring", "ring values outside [0, %d): those points get no normal", n_rings)
 
-    sel = np.nonzero(keep)[0]
+    sel = sel[:n_sel]
     if has_time:
         n_fin = n - counters["nan_points"]
         # header stamp at (or inside) the scan: offsets relative to the earliest point instead
         shift = float(tmin) if (n_fin > 0 and tmin < 0.0) else 0.0
         counters["stamp_shift"] = shift
         scan_duration = float(tmax - shift) if n_fin > 0 else 0.0
-        t = time_[sel] - shift
-        order = np.argsort(t, kind="stable")
-        sel = sel[order]
-        t = t[order]
+        t = np.empty(n_sel)
+        if not _shifted_times(time_, sel, shift, t):  # not yet in time order: stable sort
+            order = np.argsort(t, kind="stable")
+            sel = sel[order]
+            t = t[order]
     else:
         shift = 0.0
         scan_duration = 0.0
-        t = np.zeros(sel.size)
+        t = np.zeros(n_sel)
 
     if compute_normals and n > counters["nan_points"]:
         # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
         normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
     else:
-        normals = np.full((sel.size, 3), np.nan)
-    counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))
-    counters["kept"] = int(sel.size)
-    if inten is not None:
-        out_int = np.nan_to_num(inten[sel], nan=0.0, posinf=0.0, neginf=0.0)
-    else:
-        out_int = np.zeros(sel.size, dtype=np.float32)
-    return PreprocessedScan(points=pts[sel], times=t, normals=normals, intensity=out_int,
-                            ring=ring[sel], scan_duration=scan_duration, has_time=has_time,
+        normals = np.full((n_sel, 3), np.nan)
+    out_p = np.empty((n_sel, 3))
+    out_int = np.zeros(n_sel, dtype=np.float32)
+    out_ring = np.empty(n_sel, dtype=np.int64)
+    counters["no_normal_points"] = int(_take(pts, ring, inten if inten is not None else np.zeros(0, np.float32),
+                                             inten is not None, normals, sel, out_p, out_int, out_ring))
+    counters["kept"] = int(n_sel)
+    return PreprocessedScan(points=out_p, times=t, normals=normals, intensity=out_int,
+                            ring=out_ring, scan_duration=scan_duration, has_time=has_time,
                             stamp_shift=shift, counters=counters)
 
 
 @njit(cache=True, nogil=True)
-def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, keep):
+def _shifted_times(times, sel, shift, out):
+    """out = times[sel] - shift; returns True when out is already ascending."""
+    ok = True
+    prev = -np.inf
+    for j in range(sel.shape[0]):
+        v = times[sel[j]] - shift
+        out[j] = v
+        if v < prev:
+            ok = False
+        prev = v
+    return ok
+
+
+@njit(cache=True, nogil=True)
+def _take(points, ring, intensity, has_intensity, normals, sel, out_p, out_int, out_ring):
+    """The kept points, rings and intensities (non-finite intensity -> 0) by index; returns the number of
+    kept points without a normal."""
+    n_no = 0
+    for j in range(sel.shape[0]):
+        i = sel[j]
+        out_p[j, 0] = points[i, 0]
+        out_p[j, 1] = points[i, 1]
+        out_p[j, 2] = points[i, 2]
+        out_ring[j] = ring[i]
+        if has_intensity:
+            v = intensity[i]
+            out_int[j] = v if np.isfinite(v) else np.float32(0.0)
+        if not np.isfinite(normals[j, 0]):
+            n_no += 1
+    return n_no
+
+
+@njit(cache=True, nogil=True)
+def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, sel):
     """Filters of `preprocess` in one pass over the cloud, in cloud order.
 
-    Writes keep (N,) and sets ring to -1 for non-finite points and rings outside [0, n_rings).
-    Returns (nan, bad_ring, blind, far, filtered, t_min, t_max) over the finite points.
+    Writes the indices of the kept points to sel[:n_kept] (ascending) and sets ring to -1 for non-finite
+    points and rings outside [0, n_rings). Returns (nan, bad_ring, blind, far, filtered, t_min, t_max,
+    n_kept), t_min / t_max over the finite points.
     """
     n = points.shape[0]
-    cnt = np.zeros(n_rings + 1, dtype=np.int64)
+    phase = np.zeros(n_rings + 1, dtype=np.int64)  # points of the ring since its last kept one, mod k
+    n_sel = 0
     n_nan = 0
     n_bad = 0
     n_blind = 0
@@ -212,7 +248,6 @@ def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, keep)
         x = points[i, 0]
         y = points[i, 1]
         z = points[i, 2]
-        keep[i] = False
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)) or (has_time and not np.isfinite(times[i])):
             n_nan += 1
             ring[i] = -1
@@ -232,12 +267,15 @@ def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, keep)
         if r2 > max2:
             n_far += 1
             continue
-        if cnt[g] % k == 0:
-            keep[i] = True
+        ph = phase[g]
+        if ph == 0:
+            sel[n_sel] = i
+            n_sel += 1
         else:
             n_filt += 1
-        cnt[g] += 1
-    return n_nan, n_bad, n_blind, n_far, n_filt, tmin, tmax
+        ph += 1
+        phase[g] = 0 if ph == k else ph
+    return n_nan, n_bad, n_blind, n_far, n_filt, tmin, tmax, n_sel
 
 
 @njit(cache=True, nogil=True)

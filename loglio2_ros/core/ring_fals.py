@@ -40,15 +40,48 @@ logger = logging.getLogger(__name__)
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, nogil=True)
+# atan(a) ~ a P(a^2) on [0, 1], degree 6 in a^2 (iteratively reweighted least squares; max error
+# 2.5e-7 rad over a 2e6-point grid)
+_ATAN_C = (0.9999961106668864, -0.3331736544928561, 0.19807793918413283, -0.13233265663889526,
+           0.07962236752040903, -0.03360315524839378, 0.006811459662014673)
+# the polynomial's column is used only when az / step + 0.5 is farther than _ATAN_TOL / step bins from a bin
+# edge (ten times the polynomial's error); math.atan2 decides the others
+_ATAN_TOL = 2.5e-6
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _atan2_fast(y, x):
+    """atan2(y, x) to ~2.5e-7 rad (a polynomial, Estrin's scheme, no libm call); NaN for x = y = 0."""
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    mx = ay if swap else ax
+    if not (mx > 0.0):
+        return np.nan
+    a = (ax if swap else ay) / mx
+    s = a * a
+    s2 = s * s
+    c = _ATAN_C
+    t = a * ((c[0] + c[1] * s) + s2 * (c[2] + c[3] * s) + s2 * s2 * ((c[4] + c[5] * s) + s2 * c[6]))
+    if swap:
+        t = 0.5 * math.pi - t
+    if x < 0.0:
+        t = math.pi - t
+    return -t if y < 0.0 else t
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _build_image(points, ring, n_rings, n_cols, rng, vec, pix):
     """Range image: rng (R, C) range (0 = empty), vec (R, C, 3) unit bearing, pix (N,) pixel or -1.
 
     Column from atan2(y, -x) in [0, 360) degrees, rounded to the nearest of n_cols bins (anchors §2.2).
-    A later point overwrites an earlier one in the same pixel.
+    A later point overwrites an earlier one in the same pixel. The angle comes from a polynomial
+    (`_atan2_fast`, cheaper than libm's); within ten times its error of a bin edge it is recomputed with
+    math.atan2, so every column is the one math.atan2 gives.
     """
     n = points.shape[0]
     step = _TWO_PI / n_cols
+    edge = _ATAN_TOL / step
     n_bad = 0
     for i in range(n):
         x = points[i, 0]
@@ -60,10 +93,19 @@ def _build_image(points, ring, n_rings, n_cols, rng, vec, pix):
             pix[i] = -1
             n_bad += 1
             continue
-        az = math.atan2(y, -x)
+        az = _atan2_fast(y, -x)
         if az < 0.0:
             az += _TWO_PI
-        c = int(math.floor(az / step + 0.5)) % n_cols
+        u = az / step + 0.5
+        f = u - math.floor(u)
+        if not (f > edge and f < 1.0 - edge):  # near a bin edge (or x = y = 0: NaN): exact angle
+            az = math.atan2(y, -x)
+            if az < 0.0:
+                az += _TWO_PI
+            u = az / step + 0.5
+        c = int(math.floor(u))  # u in [0.5, n_cols + 0.5]
+        if c >= n_cols:
+            c -= n_cols
         rng[r, c] = rho
         vec[r, c, 0] = x / rho
         vec[r, c, 1] = y / rho
