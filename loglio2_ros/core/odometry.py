@@ -50,6 +50,7 @@ STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_
 
 
 ZUPT_SIGMA = 0.01  # m/s, zero-velocity pseudo-measurement at the initial rest
+ZUPT_MOTION = 0.05  # m, a LiDAR position correction this large in one scan ends the rest (0.5 m/s at 10 Hz)
 # degeneracy-aware point selection (see `_AxisFeatures`)
 FEATURE_NORMAL_MIN = 0.6  # |n . a| of a point's Ring FALS normal with a weak axis a to be a candidate
 FEATURE_RADIUS = 0.5  # m, neighbourhood of a candidate in the feature map
@@ -182,6 +183,9 @@ class Pipeline:
         self.scans_processed = 0
         self._ready: List[ScanResult] = []  # finished while resetting; handed out by the next call
         self._reset_state()
+        from loglio2_ros.warmup import start_background_warmup  # cold numba cache: compile the back half on core 2
+
+        start_background_warmup()
 
     # ------------------------------------------------------------------ buffering / synchronisation
     def _reset_state(self) -> None:
@@ -404,8 +408,6 @@ class Pipeline:
                         traj.gap_s, scan_end)
         if len(imu):
             self._last_sample = (imu.t[-1], imu.gyro[-1], imu.acc[-1])
-        if self._at_rest:
-            state, P = self._zero_velocity(state, P, imu, scan_end)
         if cfg.odometry.undistort and ps.has_time:
             pts_l = undistort(ps.points, ps.times, scan_start, traj, self.R_LI, self.t_LI)
         else:
@@ -425,6 +427,7 @@ class Pipeline:
         # --- iterated update with re-association every iteration (eqs. 22, 23)
         t3 = time.perf_counter()
         measure = self._make_measurement(pts_ds, nrm_ds, cov_rb, feat)
+        p_prior = state.p.copy()
         state, P, info = ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
             degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress,
@@ -440,6 +443,13 @@ class Pipeline:
         if degenerate:
             self.counters["degenerate_scans"] += 1
         self.counters["axis_feature_rows"] += int(info.get("n_aligned_rows", 0))
+        if self._at_rest:  # after the LiDAR update: a sensor moving smoothly looks static to the IMU, not to the LiDAR
+            jump = float(np.linalg.norm(state.p - p_prior))
+            if jump > ZUPT_MOTION:
+                self._at_rest = False
+                log.info("LiDAR correction of %.2f m in one scan: the sensor is moving, zero-velocity updates end", jump)
+            else:
+                state, P = self._zero_velocity(state, P, imu, scan_end)
 
         # --- divergence guard
         if not ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
