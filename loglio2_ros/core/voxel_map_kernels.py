@@ -448,7 +448,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         elif key in D:
             node = D[key]
         else:
-            node = _alloc_node(S, meta, free_nodes, 0, (kx + 0.5) * vs, (ky + 0.5) * vs, (kz + 0.5) * vs)
+            node = _alloc_node(S, meta, free_nodes, np.int64(0), (kx + 0.5) * vs, (ky + 0.5) * vs, (kz + 0.5) * vs)
             n_key[node] = key
             D[key] = node
             meta[M_NEW_ROOTS] += 1
