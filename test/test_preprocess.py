@@ -265,3 +265,27 @@ def test_voxel_downsample_order_ties_and_cloud_order():
     np.testing.assert_array_equal(keys[a], k2[b])
     np.testing.assert_allclose(P2[b], P[a], atol=1e-12)
     np.testing.assert_allclose(T2[b], T[a], atol=1e-15)
+
+
+def test_time_ordered_cloud_fields_against_brute_force():
+    """A cloud already in time order (column-major firing) takes no sort: kept points, times, rings and
+    intensities (non-finite -> 0) equal the brute-force selection, in cloud order."""
+    pts, ring, t = room_scan(seed=12)
+    order = np.argsort(t, kind="stable")  # column-major: ascending time
+    pts, ring, t = pts[order], ring[order], t[order] + 0.01
+    inten = np.random.default_rng(3).uniform(0, 100, len(pts)).astype(np.float32)
+    inten[::7] = np.nan
+    inten[::11] = np.inf
+    out = preprocess(Scan(0.0, pts, intensity=inten, ring=ring, time=t), blind=1.0, point_filter_num=3,
+                     n_rings=32, n_cols=360, compute_normals=True)
+    _, _, kept = brute_force_counts(pts, ring, t, 1.0, 3, 32)
+    assert len(kept) == out.counters["kept"] > 1000
+    np.testing.assert_array_equal(out.points, pts[kept])
+    np.testing.assert_array_equal(out.times, t[kept])
+    np.testing.assert_array_equal(out.ring, ring[kept])
+    exp_int = np.where(np.isfinite(inten[kept]), inten[kept], 0.0).astype(np.float32)
+    np.testing.assert_array_equal(out.intensity, exp_int)
+    assert out.intensity.dtype == np.float32
+    full = estimate_normals(pts, ring, 32, 360)[kept]
+    np.testing.assert_array_equal(out.normals, full)
+    assert out.counters["no_normal_points"] == int(np.sum(~np.isfinite(full[:, 0])))

@@ -300,3 +300,67 @@ def test_fals_matches_brute_force_least_squares(window, include_empty):
     assert ok.sum() > 1500 and (~ok).sum() > 20  # both outcomes exercised (25 % holes)
     np.testing.assert_array_equal(np.isfinite(N[idx, 0]), ok)
     assert np.abs(N[idx][ok] - ref[ok]).max() < 1e-6
+
+
+def test_median_gather_lanes_match_numpy_with_holes_edges_and_seam():
+    """The vectorised 5x5 median at requested pixels (holes, top / bottom rows, the 360 deg seam, more than one
+    lane batch and block) vs np.median of the valid window values (centre twice when their number is even)."""
+    from loglio2_ros.core.ring_fals import _PAD, _median_gather
+
+    rng = np.random.default_rng(3)
+    R, C = 11, 130
+    img = rng.normal(size=(R, C, 3))
+    img /= np.linalg.norm(img, axis=2, keepdims=True)
+    img[rng.random((R, C)) < 0.35] = np.nan
+    img[4, :] = np.nan  # a whole empty row
+    nrmp = np.full((R + 2 * _PAD, C, 3), np.nan)
+    nrmp[_PAD:_PAD + R] = img
+    pix = np.r_[rng.permutation(R * C), -1, rng.integers(0, R * C, 200)]
+    for half in (2, 1):
+        out = np.empty((len(pix), 3))
+        _median_gather(nrmp, half, pix, out)
+        n_checked = 0
+        for o, p in enumerate(pix):
+            if p < 0:
+                assert np.all(np.isnan(out[o]))
+                continue
+            r, c = divmod(int(p), C)
+            if not np.isfinite(img[r, c, 0]):
+                assert np.all(np.isnan(out[o]))
+                continue
+            vals = [img[rr, (c + dc) % C] for rr in range(max(0, r - half), min(R, r + half + 1))
+                    for dc in range(-half, half + 1)]
+            vals = np.array([v for v in vals if np.isfinite(v[0])])
+            if len(vals) % 2 == 0:
+                vals = np.vstack([vals, img[r, c]])
+            m = np.median(vals, axis=0)
+            nrm = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])  # the kernel's operation order
+            if nrm < 1e-6:
+                assert np.all(np.isnan(out[o]))
+                continue
+            np.testing.assert_array_equal(out[o], m / nrm)  # the median is one of the values: exact
+            n_checked += 1
+        assert n_checked > 700
+
+
+def test_range_image_columns_match_exact_atan2():
+    """Columns from the polynomial atan2 (exact atan2 near bin edges) vs numpy's arctan2 rounding, including
+    azimuths within 1e-9 rad of bin edges, the 0 / 360 deg seam and x = y = 0."""
+    from loglio2_ros.core.ring_fals import _build_image
+
+    rng = np.random.default_rng(8)
+    for n_cols in (1800, 1024, 4000):
+        step = 2 * np.pi / n_cols
+        ang = np.r_[rng.uniform(-np.pi, np.pi, 50000),
+                    (rng.integers(0, n_cols, 50000) - 0.5) * step + rng.normal(0, 1e-9, 50000),
+                    rng.normal(0, 1e-12, 100), np.pi + rng.normal(0, 1e-12, 100)]
+        rad = rng.uniform(0.5, 80.0, len(ang))
+        P = np.c_[-np.cos(ang) * rad, np.sin(ang) * rad, rng.normal(0, 2, len(ang))]
+        P = np.r_[P, [[0.0, 0.0, 1.0], [-0.0, 0.0, -2.0], [3.0, -0.0, 0.5], [-3.0, -0.0, 0.5]]]
+        ring = np.zeros(len(P), np.int64)
+        pix = np.empty(len(P), np.int64)
+        _build_image(P, ring, 1, n_cols, np.zeros((1, n_cols)), np.zeros((1, n_cols, 3)), pix)
+        az = np.arctan2(P[:, 1], -P[:, 0])
+        az = np.where(az < 0, az + 2 * np.pi, az)
+        col = np.floor(az / step + 0.5).astype(np.int64) % n_cols
+        np.testing.assert_array_equal(pix, col)
