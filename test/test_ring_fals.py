@@ -305,7 +305,7 @@ def test_fals_matches_brute_force_least_squares(window, include_empty):
 def test_median_gather_lanes_match_numpy_with_holes_edges_and_seam():
     """The vectorised 5x5 median at requested pixels (holes, top / bottom rows, the 360 deg seam, more than one
     lane batch and block) vs np.median of the valid window values (centre twice when their number is even)."""
-    from loglio2_ros.core.ring_fals import _PAD, _median_gather
+    from loglio2_ros.core.ring_fals import _PAD, _median_gather, _median_gather_select
 
     rng = np.random.default_rng(3)
     R, C = 11, 130
@@ -316,9 +316,9 @@ def test_median_gather_lanes_match_numpy_with_holes_edges_and_seam():
     nrmp = np.full((R + 2 * _PAD, C, 3), np.nan)
     nrmp[_PAD:_PAD + R] = img
     pix = np.r_[rng.permutation(R * C), -1, rng.integers(0, R * C, 200)]
-    for half in (2, 1):
+    for half in (2, 1, 3):
         out = np.empty((len(pix), 3))
-        _median_gather(nrmp, half, pix, out)
+        (_median_gather if half == 2 else _median_gather_select)(nrmp, half, pix, out)
         n_checked = 0
         for o, p in enumerate(pix):
             if p < 0:

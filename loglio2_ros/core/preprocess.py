@@ -167,26 +167,25 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         shift = float(tmin) if (n_fin > 0 and tmin < 0.0) else 0.0
         counters["stamp_shift"] = shift
         scan_duration = float(tmax - shift) if n_fin > 0 else 0.0
-        t = np.empty(n_sel)
-        if not _shifted_times(time_, sel, shift, t):  # not yet in time order: stable sort
-            order = np.argsort(t, kind="stable")
-            sel = sel[order]
-            t = t[order]
     else:
         shift = 0.0
         scan_duration = 0.0
-        t = np.zeros(n_sel)
+    t = np.zeros(n_sel)
+    out_p = np.empty((n_sel, 3))
+    out_int = np.zeros(n_sel, dtype=np.float32)
+    out_ring = np.empty(n_sel, dtype=np.int64)
+    args = (pts, ring, time_ if has_time else np.zeros(0), has_time, shift,
+            inten if inten is not None else np.zeros(0, np.float32), inten is not None)
+    if not _take(*args, sel, t, out_p, out_int, out_ring):  # not yet in time order: stable sort, take again
+        sel = sel[np.argsort(t, kind="stable")]
+        _take(*args, sel, t, out_p, out_int, out_ring)
 
     if compute_normals and n > counters["nan_points"]:
         # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
         normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
     else:
         normals = np.full((n_sel, 3), np.nan)
-    out_p = np.empty((n_sel, 3))
-    out_int = np.zeros(n_sel, dtype=np.float32)
-    out_ring = np.empty(n_sel, dtype=np.int64)
-    counters["no_normal_points"] = int(_take(pts, ring, inten if inten is not None else np.zeros(0, np.float32),
-                                             inten is not None, normals, sel, out_p, out_int, out_ring))
+    counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))
     counters["kept"] = int(n_sel)
     return PreprocessedScan(points=out_p, times=t, normals=normals, intensity=out_int,
                             ring=out_ring, scan_duration=scan_duration, has_time=has_time,
@@ -194,24 +193,11 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
 
 
 @njit(cache=True, nogil=True)
-def _shifted_times(times, sel, shift, out):
-    """out = times[sel] - shift; returns True when out is already ascending."""
+def _take(points, ring, times, has_time, shift, intensity, has_intensity, sel, out_t, out_p, out_int, out_ring):
+    """The kept points, rings, intensities (non-finite -> 0) and times (times - shift) by index; returns True
+    when the times are ascending."""
     ok = True
     prev = -np.inf
-    for j in range(sel.shape[0]):
-        v = times[sel[j]] - shift
-        out[j] = v
-        if v < prev:
-            ok = False
-        prev = v
-    return ok
-
-
-@njit(cache=True, nogil=True)
-def _take(points, ring, intensity, has_intensity, normals, sel, out_p, out_int, out_ring):
-    """The kept points, rings and intensities (non-finite intensity -> 0) by index; returns the number of
-    kept points without a normal."""
-    n_no = 0
     for j in range(sel.shape[0]):
         i = sel[j]
         out_p[j, 0] = points[i, 0]
@@ -221,9 +207,13 @@ def _take(points, ring, intensity, has_intensity, normals, sel, out_p, out_int, 
         if has_intensity:
             v = intensity[i]
             out_int[j] = v if np.isfinite(v) else np.float32(0.0)
-        if not np.isfinite(normals[j, 0]):
-            n_no += 1
-    return n_no
+        if has_time:
+            v = times[i] - shift
+            out_t[j] = v
+            if v < prev:
+                ok = False
+            prev = v
+    return ok
 
 
 @njit(cache=True, nogil=True)

@@ -18,7 +18,8 @@ Differences from the reference, on purpose:
   (empty pixels use the mean elevation of their row and the centre azimuth of their column).
 - Windows wrap around horizontally at 360 deg; rows are clipped at the top/bottom image edge
   (no reflected duplicate rows).
-- The 5 x 5 median runs a branchless median-of-25 network (other sizes: selection); with an even
+- The 5 x 5 median runs a branchless median-of-25 network, vectorised over (point, channel) lanes
+  (other sizes: selection); with an even
   number of valid neighbours the centre pixel counts twice.
 - The row direction does not matter (Ouster's ring 0 is the top beam, Velodyne's the bottom one).
 - Pixels whose window holds too few valid pixels (fewer than `min_valid`, or all on one row or
@@ -28,12 +29,11 @@ Differences from the reference, on purpose:
 import logging
 import math
 
-# The parallel kernels below run on numba's OpenMP pool with passive waiting (set in loglio2_ros/__init__.py):
-# libgomp's default spin-waiting makes a 2-thread region several times slower than serial when the cores are
-# shared with other busy processes; passive waiting keeps it no slower than serial there, ~2x faster when idle.
+# All kernels here are serial: the median's vectorised form (`_median_block`) replaced the former 2-thread
+# parfor, which cost ~1.5 s of cold compile and gave nothing on the shared two cores.
 
 import numpy as np  # noqa: E402
-from numba import njit, prange  # noqa: E402
+from numba import njit  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -535,6 +535,48 @@ def _median_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
 
 
 @njit(cache=True, nogil=True)
+def _median_select_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
+    """`_median_one` by selection for any window size (the same medians, without the 25-network copy)."""
+    R = nrm.shape[0]
+    C = nrm.shape[1]
+    cnt = 0
+    for dr in range(-half, half + 1):
+        rr = r + dr
+        if rr < 0 or rr >= R:
+            continue
+        for dc in range(-half, half + 1):
+            cc = c + dc
+            if cc < 0:
+                cc += C
+            elif cc >= C:
+                cc -= C
+            x = nrm[rr, cc, 0]
+            if np.isfinite(x):
+                buf0[cnt] = x
+                buf1[cnt] = nrm[rr, cc, 1]
+                buf2[cnt] = nrm[rr, cc, 2]
+                cnt += 1
+    if cnt % 2 == 0:
+        buf0[cnt] = nrm[r, c, 0]
+        buf1[cnt] = nrm[r, c, 1]
+        buf2[cnt] = nrm[r, c, 2]
+        cnt += 1
+    k = (cnt - 1) // 2
+    m0 = _select(buf0, cnt, k)
+    m1 = _select(buf1, cnt, k)
+    m2 = _select(buf2, cnt, k)
+    s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    if s < 1e-6:
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+    else:
+        out[i, 0] = m0 / s
+        out[i, 1] = m1 / s
+        out[i, 2] = m2 / s
+
+
+@njit(cache=True, nogil=True)
 def _median_filter(nrm, half, out):
     """Per-channel median over the valid normals of the (2 half + 1)^2 window, then renormalise.
 
@@ -555,13 +597,12 @@ def _median_filter(nrm, half, out):
             _median_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
 
 
-_MEDIAN_BLOCK = 512  # points per parallel block
 _LANE_POINTS = 64  # points per vectorised median batch: V (25, 3 x 64) float64 = 38 KB stays in L1
 _PAD = 2  # NaN rows above and below the normal image given to `_median_gather`
 
 
 @njit(cache=True, nogil=True)
-def _median_block(nrmp, half, pix, i0, i1, out):
+def _median_block(nrmp, pix, i0, i1, out):
     """`_median_gather` for the points i0 <= i < i1.
 
     5 x 5 windows go through the median network together, one lane per (point, channel)
@@ -569,12 +610,8 @@ def _median_block(nrmp, half, pix, i0, i1, out):
     valid normal as it is, an empty pixel (the NaN rows of nrmp beyond the image edge included) as -2 and
     +2 in turn, and when their number is odd the last one becomes the centre. That is the multiset of
     `_median_one` (valid normals, the centre twice when their number is even, equal numbers of -2 / +2
-    outside [-1, 1]), so the medians are identical. Other window sizes take `_median_one`."""
+    outside [-1, 1]), so the medians are identical. Other window sizes: `_median_gather_select`."""
     C = nrmp.shape[1]
-    w = 2 * half + 1
-    buf0 = np.empty(w * w)
-    buf1 = np.empty(w * w)
-    buf2 = np.empty(w * w)
     flat = nrmp.reshape(nrmp.shape[0] * C * 3)
     V = np.empty((25, 3 * _LANE_POINTS))
     med = np.empty(3 * _LANE_POINTS)
@@ -591,9 +628,6 @@ def _median_block(nrmp, half, pix, i0, i1, out):
                 continue
             r = p // C
             c = p - r * C
-            if half != 2:
-                _median_one(nrmp, r + _PAD, c, half, buf0, buf1, buf2, out, i)
-                continue
             for d in range(5):
                 cc = c - 2 + d
                 if cc < 0:
@@ -642,16 +676,36 @@ def _median_block(nrmp, half, pix, i0, i1, out):
             nf = 0
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _median_gather(nrmp, half, pix, out):
     """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
     `_median_filter` followed by `_gather`, without filtering pixels no kept point uses.
     nrmp (R + 2 _PAD, C, 3): the normal image between _PAD NaN rows above and below.
-    Blocks of points run in parallel (`_median_block`, independent writes)."""
-    N = pix.shape[0]
-    n_blocks = (N + _MEDIAN_BLOCK - 1) // _MEDIAN_BLOCK
-    for blk in prange(n_blocks):
-        _median_block(nrmp, half, pix, blk * _MEDIAN_BLOCK, min(N, (blk + 1) * _MEDIAN_BLOCK), out)
+    Serial: parallel=True cost ~1.5 s of cold compile for no gain on the shared two cores.
+    5 x 5 only (`_median_block`); other sizes: `_median_gather_select`."""
+    if half != 2:
+        raise ValueError("_median_gather is the 5 x 5 median")
+    _median_block(nrmp, pix, 0, pix.shape[0], out)
+
+
+@njit(cache=True, nogil=True)
+def _median_gather_select(nrmp, half, pix, out):
+    """`_median_gather` for any window size, by selection per point (a separate kernel, so the default
+    5 x 5 path does not compile it)."""
+    C = nrmp.shape[1]
+    w = 2 * half + 1
+    buf0 = np.empty(w * w)
+    buf1 = np.empty(w * w)
+    buf2 = np.empty(w * w)
+    for i in range(pix.shape[0]):
+        p = pix[i]
+        if p < 0 or not np.isfinite(nrmp[_PAD + p // C, p % C, 0]):
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+            continue
+        r = p // C
+        _median_select_one(nrmp, r + _PAD, p - r * C, half, buf0, buf1, buf2, out, i)
 
 
 @njit(cache=True, nogil=True)
@@ -723,7 +777,10 @@ def estimate_normals(points, ring, n_rings, n_cols, window=3, median=5, min_vali
         pix = np.ascontiguousarray(pix[np.asarray(select, dtype=np.int64)])
     out = np.empty((pix.shape[0], 3))
     if median > 1:
-        _median_gather(nrmp, median // 2, pix, out)
+        if median == 5:
+            _median_gather(nrmp, 2, pix, out)
+        else:
+            _median_gather_select(nrmp, median // 2, pix, out)
     else:
         _gather(nrm, pix, out)
     if return_info:
