@@ -64,7 +64,7 @@ def warm_back_half() -> None:
 
 
 def _warm_plane_callees() -> None:
-    """The plane kernels that map insertion and refits call, with the argument types they get there (rows of the
+    """The (not inlined) plane kernels that map insertion and refits call, with the argument types they get there (rows of the
     map's structure-of-arrays: 1-D / 2-D C views, int64 counts, float64 thresholds). They are compiled (and
     cached) through their own dispatchers, so the main process's insert_points / process_dirty find them."""
     from loglio2_ros.core import plane
@@ -73,8 +73,6 @@ def _warm_plane_callees() -> None:
                                                           ("C6", (6, 6)), ("eigvar", (3,)), ("mom", (plane.MOM_SIZE,)))}
     pts = np.random.default_rng(1).normal(size=(8, 3)) * [1.0, 1.0, 0.01]
     covs = np.tile(np.eye(3) * 1e-4, (8, 1, 1))
-    for i in range(8):
-        plane.plane_moments_add_nb(S["mom"][0], pts[i, 0], pts[i, 1], pts[i, 2], covs[i])
     plane.plane_apply_rigorous_moments_nb(S["mom"][0], np.int64(8), S["c"][1], S["c"][0], S["A"][0], S["ev"][0],
                                           S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
     plane.plane_lufa_step_nb(np.int64(9), S["c"][0], S["A"][0], S["ev"][0], S["U"][0], S["C6"][0],

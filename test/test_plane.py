@@ -76,10 +76,12 @@ def test_rigorous_from_moments_equals_the_traversal(seed):
     for n, noise in ((6, 0.03), (40, 0.001), (900, 0.03), (300, 0.3)):
         P, C = _patch(rng, n, noise=noise)
         origin = P.mean(0) + rng.uniform(-0.8, 0.8, 3) if n % 2 == 0 else np.zeros(3)
-        mom = np.zeros(MOM_SIZE)
+        moms = np.zeros((2, MOM_SIZE))
         for i in range(n):
             x = P[i] - origin
-            plane_moments_add_nb(mom, x[0], x[1], x[2], C[i])
+            plane_moments_add_nb(moms, 1, x[0], x[1], x[2], *C[i][[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
+        assert not moms[0].any()
+        mom = moms[1]
         c_r, A_r, w_r, U_r, C6_r, ev_r = plane_rigorous_nb(P, C)
         state = [np.zeros(3), np.zeros((3, 3)), np.zeros(3), -U_r, np.zeros((6, 6)), np.zeros(3)]
         plane_apply_rigorous_moments_nb(mom, n, origin, *state, np.zeros(MOM_WS))

@@ -38,7 +38,7 @@ def _inv_gap(l1, lm, l3):
     return 1.0 / g
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _welford_into(k, center, A, p, d):
     """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8); d <- Delta = p - m^{k-1}."""
     for a in range(3):
@@ -61,7 +61,7 @@ def plane_welford_nb(k, center, A, p):
     return d
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _jacobi3(B, V):
     """Cyclic Jacobi on the symmetric 3x3 B in place (B <- P^T B P, diagonal on return), V <- V P."""
     for _sweep in range(50):
@@ -108,7 +108,7 @@ def plane_eigen_nb(A, evals, evecs):
     _eigen_ws_nb(A, evals, evecs, np.empty((4, 3, 3)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _eigen_ws_nb(A, evals, evecs, ws):
     """`plane_eigen_nb` with caller-provided scratch ws (4, 3, 3) (no allocation)."""
     prev_set = False
@@ -401,24 +401,25 @@ def _pair(a, b):
     return 3 * a - (a * (a + 1)) // 2 + b
 
 
-@njit(cache=True, nogil=True)
-def plane_moments_add_nb(mom, x0, x1, x2, cov):
-    """Add the point x = p - origin with covariance cov (3, 3) to the moment vector mom (MOM_SIZE,) in place."""
+@njit(cache=True, nogil=True, inline="always")
+def plane_moments_add_nb(moms, row, x0, x1, x2, s00, s01, s02, s11, s12, s22):
+    """Add the point x = p - origin with the symmetric covariance (s00, s01, s02, s11, s12, s22) to the moment
+    vector moms[row] (moms: (M, MOM_SIZE)) in place. Scalars and a row index, no array views: this runs once per
+    point inserted in the map."""
     xx = (x0 * x0, x0 * x1, x0 * x2, x1 * x1, x1 * x2, x2 * x2)
-    s = (cov[0, 0], 0.5 * (cov[0, 1] + cov[1, 0]), 0.5 * (cov[0, 2] + cov[2, 0]), cov[1, 1],
-         0.5 * (cov[1, 2] + cov[2, 1]), cov[2, 2])
-    mom[_M_X] += x0
-    mom[_M_X + 1] += x1
-    mom[_M_X + 2] += x2
+    sv = (s00, s01, s02, s11, s12, s22)
+    moms[row, _M_X] += x0
+    moms[row, _M_X + 1] += x1
+    moms[row, _M_X + 2] += x2
     for c in range(6):
-        mom[_M_XX + c] += xx[c]
-        mom[_M_S + c] += s[c]
-        mom[_M_XS + c] += x0 * s[c]
-        mom[_M_XS + 6 + c] += x1 * s[c]
-        mom[_M_XS + 12 + c] += x2 * s[c]
-    for p in range(6):
+        moms[row, _M_XX + c] += xx[c]
+        moms[row, _M_S + c] += sv[c]
+        moms[row, _M_XS + c] += x0 * sv[c]
+        moms[row, _M_XS + 6 + c] += x1 * sv[c]
+        moms[row, _M_XS + 12 + c] += x2 * sv[c]
+    for q in range(6):
         for c in range(6):
-            mom[_M_XXS + 6 * p + c] += xx[p] * s[c]
+            moms[row, _M_XXS + 6 * q + c] += xx[q] * sv[c]
 
 
 @njit(cache=True, nogil=True)
@@ -517,14 +518,14 @@ def plane_apply_rigorous_moments_nb(mom, n, origin, center, A, evals, evecs, cov
 # ---------------------------------------------------------------------------------------------------
 # LUFA, eqs. (12), (14)-(20): O(1) per point
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _mm(X, Y, out):
     for a in range(3):
         for b in range(3):
             out[a, b] = X[a, 0] * Y[0, b] + X[a, 1] * Y[1, b] + X[a, 2] * Y[2, b]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _mmt(X, Y, out):
     """out = X Y^T"""
     for a in range(3):

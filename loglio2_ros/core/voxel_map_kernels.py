@@ -213,11 +213,12 @@ def _release_points(S, C, meta, free_chunks, node):
     n_stored[node] = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta, free_chunks,
-                  node, p, cov, v):
-    """Store one point (with covariance and view vector) at the end of a node's chunk list and add it to the
-    node's moments (the rigorous fit reads those, not the stored points; these are kept for splits)."""
+                  node, src_p, src_c, src_v, j):
+    """Store point j of (src_p, src_c, src_v) (point, covariance, view vector rows) at the end of a node's chunk
+    list and add it to the node's moments (the rigorous fit reads those; the stored points serve splits).
+    Rows by index, not views: array views cost atomic reference counts on this per-point path."""
     s = n_stored[node]
     if n_tail[node] < 0 or s % CHUNK == 0:
         if meta[M_CHUNK_FREE] > 0:
@@ -234,13 +235,15 @@ def _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_co
         n_tail[node] = c
     slot = n_tail[node] * CHUNK + s % CHUNK
     for a in range(3):
-        c_pts[slot, a] = p[a]
-        c_view[slot, a] = v[a]
+        c_pts[slot, a] = src_p[j, a]
+        c_view[slot, a] = src_v[j, a]
         for b in range(3):
-            c_cov[slot, a, b] = cov[a, b]
+            c_cov[slot, a, b] = src_c[j, a, b]
     n_stored[node] = s + 1
-    plane_moments_add_nb(n_mom[node], p[0] - n_center[node, 0], p[1] - n_center[node, 1], p[2] - n_center[node, 2],
-                         cov)
+    plane_moments_add_nb(n_mom, node, src_p[j, 0] - n_center[node, 0], src_p[j, 1] - n_center[node, 1],
+                         src_p[j, 2] - n_center[node, 2], src_c[j, 0, 0], 0.5 * (src_c[j, 0, 1] + src_c[j, 1, 0]),
+                         0.5 * (src_c[j, 0, 2] + src_c[j, 2, 0]), src_c[j, 1, 1],
+                         0.5 * (src_c[j, 1, 2] + src_c[j, 2, 1]), src_c[j, 2, 2])
 
 
 @njit(cache=True, nogil=True)
@@ -435,10 +438,12 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         if free_n < node_margin or free_c < chunk_margin:
             return t
         i = order[t]
-        p = points[i]          # finite (prepare_batch)
-        kx = root_index(p[0], vs)
-        ky = root_index(p[1], vs)
-        kz = root_index(p[2], vs)
+        px = points[i, 0]      # finite (prepare_batch); scalars, not a view (see _append_point)
+        py = points[i, 1]
+        pz = points[i, 2]
+        kx = root_index(px, vs)
+        ky = root_index(py, vs)
+        kz = root_index(pz, vs)
         key = pack_key(kx, ky, kz)
         if key < 0:
             meta[M_RANGE_DROP] += 1
@@ -456,11 +461,11 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         last_root = node
         while n_state[node] == SPLIT:
             ci = 0
-            if p[0] > n_center[node, 0]:
+            if px > n_center[node, 0]:
                 ci += 4
-            if p[1] > n_center[node, 1]:
+            if py > n_center[node, 1]:
                 ci += 2
-            if p[2] > n_center[node, 2]:
+            if pz > n_center[node, 2]:
                 ci += 1
             ch = n_child[node, ci]
             if ch < 0:
@@ -480,7 +485,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
         for a in range(3):
             n_view[node, a] += views[i, a]
         _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta,
-                      free_chunks, node, p, covs[i], views[i])
+                      free_chunks, node, points, covs, views, i)
         k = n_count[node]
         if n_flags[node, F_DIRTY] == 1:
             continue                          # a rigorous recompute is pending: it will include p
@@ -505,7 +510,7 @@ def insert_points(S, C, meta, free_nodes, free_chunks, dirty, D, ip, fp, lps,
             continue
         n_pending[node] = 0
         ok = plane_lufa_step_nb(k, p_center[node], p_A[node], p_evals[node], p_evecs[node],
-                                p_cov[node], p_eigvar[node], p, covs[i],
+                                p_cov[node], p_eigvar[node], points[i], covs[i],
                                 fp[P_LAMBDA_THR], fp[P_NORMAL_THR])
         meta[M_LUFA] += 1
         if n_state[node] == PLANE:
@@ -565,7 +570,7 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
             for a in range(3):
                 n_view[ch, a] += c_view[slot, a]
             _append_point(n_stored, n_head, n_tail, n_mom, n_center, c_next, c_pts, c_cov, c_view, meta,
-                          free_chunks, ch, c_pts[slot], c_cov[slot], c_view[slot])
+                          free_chunks, ch, c_pts, c_cov, c_view, slot)
             j += 1
         c = c_next[c]
     _release_points(S, C, meta, free_chunks, node)
