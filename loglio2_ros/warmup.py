@@ -28,14 +28,14 @@ _started = None
 def warm_back_half() -> None:
     """Call, once, the kernels the pipeline needs later than its first scan's insertion, roughly in the order it
     needs them: the plane kernels that insertion and refits call, pruning, IMU propagation and undistortion,
-    downsampling, point and world covariances, association, residual variance and Jacobians, the state difference.
+    downsampling, point and world covariances, association, the point-to-plane Jacobian, the state difference.
     Through the pipeline's own Python wrappers (they normalise dtypes and layouts, so the compiled signatures are
     the pipeline's). The first scan's kernels (Ring FALS, pre-processing, map insertion) are left to the main
     process, which reaches them at once."""
     from loglio2_ros.core import ieskf, preprocess
     from loglio2_ros.core.imu import process_noise, propagate, undistort
     from loglio2_ros.core.measurements import ImuSamples
-    from loglio2_ros.core.uncertainty import point_covariance, residual_variance, world_covariance
+    from loglio2_ros.core.uncertainty import point_covariance, world_covariance
     from loglio2_ros.core.voxel_map import VoxelMap
 
     _warm_plane_callees()
@@ -57,8 +57,7 @@ def warm_back_half() -> None:
     point_covariance(pts, 0.04, 1e-3, plane_normals=normals, point_normals=normals, roughness_eta=0.005,
                      incident_scale=0.5, incident_max=0.005)
     cov_w = world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
-    a = vm.associate(pts, cov_w, sensor_pos=np.zeros(3))  # an empty map: compiling needs no planes
-    residual_variance(pts, a.normal, a.center, a.plane_cov, cov, eye)
+    vm.associate(pts, cov_w, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map: compiling needs no planes
     ieskf.point_to_plane_jacobian(eye, np.zeros(3), pts, normals)
     state.boxplus(state.boxminus(ieskf.State()))
 
@@ -85,8 +84,8 @@ def _cache_is_cold() -> bool:
     if DISABLE_JIT:
         return False
     try:
-        from loglio2_ros.core import uncertainty
-        return not os.path.exists(uncertainty.residual_variance._cache._cache_file._index_path)
+        from loglio2_ros.core import voxel_map_kernels
+        return not os.path.exists(voxel_map_kernels.associate_kernel._cache._cache_file._index_path)
     except Exception:  # numba internals moved: assume cold (the helper then just loads what is there)
         return True
 

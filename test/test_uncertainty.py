@@ -154,23 +154,3 @@ def test_world_covariance_matches_finite_differences_and_bug_flag():
         assert np.allclose(bug[i], ref, rtol=1e-6, atol=1e-12)
     assert np.all(np.trace(bug, axis1=1, axis2=2) > 2 * np.trace(got, axis1=1, axis2=2))
 
-
-def test_residual_variance_matches_the_explicit_form():
-    """eq. (23) weight: J Sigma_nq J^T + n^T R_wl Sigma_L R_wl^T n, against a dense numpy evaluation."""
-    from loglio2_ros.core import so3
-    from loglio2_ros.core.uncertainty import residual_variance
-
-    rng = np.random.default_rng(11)
-    n = 200
-    pw = rng.normal(size=(n, 3)) * 5
-    nw = rng.normal(size=(n, 3))
-    nw /= np.linalg.norm(nw, axis=1, keepdims=True)
-    q = pw + rng.normal(size=(n, 3)) * 0.3
-    A = rng.normal(size=(n, 6, 6)) * 1e-2
-    C6 = A @ A.transpose(0, 2, 1)
-    covl = point_covariance(rng.normal(size=(n, 3)) * 10, 0.03, 2e-3)
-    R_wl = so3.exp(rng.normal(size=3))
-    J = np.concatenate([pw - q, -nw], axis=1)
-    Sw = R_wl @ covl @ R_wl.T
-    expected = np.einsum("ni,nij,nj->n", J, C6, J) + np.einsum("ni,nij,nj->n", nw, Sw, nw)
-    np.testing.assert_allclose(residual_variance(pw, nw, q, C6, covl, R_wl), expected, rtol=1e-12)

@@ -270,6 +270,14 @@ def test_association_residual_sigma_and_5_sigma_rejection():
             np.testing.assert_allclose(a.residual - a0.residual, k_sig * s * a.normal[:, 2], atol=1e-12)
     assert a0.plane_cov.shape == (50, 6, 6)
     np.testing.assert_allclose(a0.plane_cov, np.swapaxes(a0.plane_cov, 1, 2), atol=1e-15)
+    # the plane's share of sigma^2 (the filter's eq. (23) weight adds the LiDAR-frame point term to it)
+    J = np.concatenate([q - a0.center, -a0.normal], axis=1)
+    np.testing.assert_allclose(a0.plane_var, np.einsum("ni,nij,nj->n", J, a0.plane_cov, J), rtol=1e-10)
+    assert np.all(a0.plane_var > 0) and np.all(a0.plane_var < a0.sigma2)
+    lean = vm.associate(q, cq, sensor_pos=sensor, with_plane_cov=False)
+    assert lean.plane_cov.shape == (0, 6, 6)
+    for f in ("valid", "normal", "center", "residual", "sigma2", "plane_var"):
+        assert np.array_equal(getattr(lean, f), getattr(a0, f)), f
 
 
 def test_association_picks_right_plane_and_normal_check():

@@ -12,7 +12,6 @@ BACK_HALF = {  # kernels the helper owns: none of them may compile again in the 
     "loglio2_ros.core.voxel_map_kernels.prune_kernel",
     "loglio2_ros.core.uncertainty._world_cov_nb",
     "loglio2_ros.core.uncertainty._point_covariance_nb",
-    "loglio2_ros.core.uncertainty.residual_variance",
     "loglio2_ros.core.imu._propagate_nb",
     "loglio2_ros.core.imu._undistort_nb",
 }

@@ -34,7 +34,7 @@ from loglio2_ros.core import preprocess as pre
 from loglio2_ros.core.config import Config
 from loglio2_ros.core.imu import ImuInitializer, process_noise, propagate, undistort
 from loglio2_ros.core.measurements import ImuSamples, Scan
-from loglio2_ros.core.uncertainty import point_covariance, residual_variance, world_covariance
+from loglio2_ros.core.uncertainty import point_covariance, world_covariance
 from loglio2_ros.core.voxel_map import VoxelMap
 
 log = logging.getLogger("loglio2_ros.odometry")
@@ -568,7 +568,7 @@ class Pipeline:
             R, p = state.R, state.p
             p_w = pts_b @ R.T + p
             cov_w = self._world_cov(pts_l, cov_rb, state, P_prior)  # association gate: pose uncertainty included
-            a = vm.associate(p_w, cov_w, sensor_pos=R @ t_LI + p)
+            a = vm.associate(p_w, cov_w, sensor_pos=R @ t_LI + p, with_plane_cov=False)
             idx = np.flatnonzero(a.valid)
             n_w = a.normal[idx]
             R_wl = R @ R_LI
@@ -577,7 +577,8 @@ class Pipeline:
             normals_full[idx] = n_l
             self._assoc_normals = normals_full
             cov_l = self._lidar_covariance(pts_l[idx], normals_l[idx], n_l)
-            sigma2 = residual_variance(p_w[idx], n_w, a.center[idx], a.plane_cov[idx], cov_l, R_wl)  # eq. (23)
+            # eq. (23): sigma^2 = J Sigma_nq J^T (the plane's share, from the association) + n^T R_wl Sigma_L R_wl^T n
+            sigma2 = a.plane_var[idx] + np.einsum("ni,nij,nj->n", n_l, cov_l, n_l)
             sigma2 = np.maximum(sigma2, 1e-12)
             H = ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
             z = -a.residual[idx]

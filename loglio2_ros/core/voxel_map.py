@@ -47,12 +47,14 @@ _NODE_FIELDS = (
 
 class Association(NamedTuple):
     """Per point: valid, plane normal (oriented), plane centre, residual n^T (p - q) (eq. (22)),
-    its variance sigma^2 = J Sigma_plane J^T + n^T Sigma_p n, and the plane 6x6 covariance over [n; q]."""
+    its variance sigma^2 = J Sigma_plane J^T + n^T Sigma_p n, the plane's share J Sigma_plane J^T of it
+    (J = [(p - q)^T, -n^T]), and the plane 6x6 covariance over [n; q] ((0, 6, 6) when not requested)."""
     valid: np.ndarray
     normal: np.ndarray
     center: np.ndarray
     residual: np.ndarray
     sigma2: np.ndarray
+    plane_var: np.ndarray
     plane_cov: np.ndarray
 
 
@@ -265,8 +267,10 @@ class VoxelMap:
             "splits": int(d[K.M_SPLITS]),
         }
 
-    def associate(self, points_w, covs_w, sensor_pos=None):
-        """Best plane per world point (covariances include pose uncertainty for the gate)."""
+    def associate(self, points_w, covs_w, sensor_pos=None, with_plane_cov=True):
+        """Best plane per world point (covariances include pose uncertainty for the gate).
+
+        with_plane_cov=False skips the (N, 6, 6) plane covariances (the filter needs only plane_var)."""
         p, c = self._check_points(points_w, covs_w)
         n = p.shape[0]
         valid = np.empty(n, dtype=np.bool_)
@@ -274,13 +278,14 @@ class VoxelMap:
         center = np.empty((n, 3))
         residual = np.empty(n)
         sigma2 = np.empty(n)
-        plane_cov = np.empty((n, 6, 6))
+        plane_var = np.empty(n)
+        plane_cov = np.empty((n if with_plane_cov else 0, 6, 6))
         use_sensor = sensor_pos is not None and self.check_normal
         sensor = (np.asarray(sensor_pos, dtype=np.float64).reshape(3) if sensor_pos is not None
                   else np.zeros(3))
         K.associate_kernel(self._S, self._dict, self._fp, self._ip, p, c, use_sensor, sensor,
-                           valid, normal, center, residual, sigma2, plane_cov)
-        return Association(valid, normal, center, residual, sigma2, plane_cov)
+                           valid, normal, center, residual, sigma2, plane_var, plane_cov, bool(with_plane_cov))
+        return Association(valid, normal, center, residual, sigma2, plane_var, plane_cov)
 
     def prune(self, position, force=False):
         """Drop root voxels farther than det_range from position (lazily: only once the position has

@@ -767,8 +767,11 @@ def _neighbour_key(p, vs, k):
 
 @njit(cache=True, nogil=True, parallel=True)
 def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
-                     valid, normal, center, residual, sigma2, plane_cov):
+                     valid, normal, center, residual, sigma2, plane_var, plane_cov, want_cov):
     """Per point: own root voxel, then (if nothing matched) one neighbouring root in metric coordinates.
+
+    plane_var: the plane's share J Sigma_nq J^T of sigma2 (J = [(p - q)^T, -n^T]); plane_cov (rows written only
+    when want_cov) the plane's 6x6 covariance.
 
     The hash lookups run serially; the subtree searches run in parallel over blocks of points, each
     block with its own scratch buffers (every point writes only its own outputs: bit-identical to
@@ -863,19 +866,30 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
                 for a in range(3):
                     normal[i, a] = p_evecs[bi, a, 0]
                     center[i, a] = p_center[bi, a]
-                for a in range(6):
-                    for c in range(6):
-                        plane_cov[i, a, c] = p_cov[bi, a, c]
+                    av[a] = points[i, a] - p_center[bi, a]
+                    nv[a] = -p_evecs[bi, a, 0]
+                pv = 0.0  # J Sigma_nq J^T, J = [(p - q)^T, -n^T] over [n; q] (anchors §2.1)
+                for a in range(3):
+                    for c in range(3):
+                        pv += (av[a] * p_cov[bi, a, c] * av[c] + 2.0 * av[a] * p_cov[bi, a, 3 + c] * nv[c]
+                               + nv[a] * p_cov[bi, 3 + a, 3 + c] * nv[c])
+                plane_var[i] = pv
+                if want_cov:
+                    for a in range(6):
+                        for c in range(6):
+                            plane_cov[i, a, c] = p_cov[bi, a, c]
             else:
                 valid[i] = False
                 residual[i] = 0.0
                 sigma2[i] = 0.0
+                plane_var[i] = 0.0
                 for a in range(3):
                     normal[i, a] = 0.0
                     center[i, a] = 0.0
-                for a in range(6):
-                    for c in range(6):
-                        plane_cov[i, a, c] = 0.0
+                if want_cov:
+                    for a in range(6):
+                        for c in range(6):
+                            plane_cov[i, a, c] = 0.0
     n_valid = 0
     for i in range(N):
         if best[i] >= 0:
