@@ -669,10 +669,11 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
 # --------------------------------------------------------------------------------------------
 # association (§VI-B, eq. (22); VoxelMap build_single_residual with metric neighbour lookup)
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_view, n_flags,
-                        root, p, cov_p, fp, use_sensor, sensor, stack, av, nv):
-    """Best plane of one root's subtree for point p: (node, residual, sigma2, score) or node -1."""
+                        root, points, covs, i, fp, use_sensor, sensor, stack, av, nv):
+    """Best plane of one root's subtree for point i: (node, residual, sigma2, score) or node -1.
+    Inlined, and the point by row index: no array views or call boundary per point (atomic reference counts)."""
     sig_num = fp[P_SIGMA_NUM]
     kin = fp[P_INPLANE_K]
     best = -1
@@ -698,13 +699,14 @@ def _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_v
         n0 = p_evecs[nd, 0, 0]
         n1 = p_evecs[nd, 1, 0]
         n2 = p_evecs[nd, 2, 0]
-        a0 = p[0] - p_center[nd, 0]
-        a1 = p[1] - p_center[nd, 1]
-        a2 = p[2] - p_center[nd, 2]
+        a0 = points[i, 0] - p_center[nd, 0]
+        a1 = points[i, 1] - p_center[nd, 1]
+        a2 = points[i, 2] - p_center[nd, 2]
         has_view = n_view[nd, 0] != 0.0 or n_view[nd, 1] != 0.0 or n_view[nd, 2] != 0.0
         if use_sensor and has_view:
             # the oriented normal faces the sensors that saw the plane (check_normal)
-            if (p[0] - sensor[0]) * n0 + (p[1] - sensor[1]) * n1 + (p[2] - sensor[2]) * n2 > 0.0:
+            if ((points[i, 0] - sensor[0]) * n0 + (points[i, 1] - sensor[1]) * n1
+                    + (points[i, 2] - sensor[2]) * n2 > 0.0):
                 continue
         r = n0 * a0 + n1 * a1 + n2 * a2                          # eq. (22)
         d2 = a0 * a0 + a1 * a1 + a2 * a2 - r * r
@@ -723,7 +725,7 @@ def _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs, p_cov, n_v
             for w in range(3):
                 s2 += (av[u] * p_cov[nd, u, w] * av[w]
                        - 2.0 * av[u] * p_cov[nd, u, 3 + w] * nv[w]
-                       + nv[u] * (p_cov[nd, 3 + u, 3 + w] + cov_p[u, w]) * nv[w])
+                       + nv[u] * (p_cov[nd, 3 + u, 3 + w] + covs[i, u, w]) * nv[w])
         if not (s2 > 0.0):
             continue
         sig = np.sqrt(s2)
@@ -742,15 +744,15 @@ _ASSOC_BLOCK = 256
 
 
 @njit(cache=True, nogil=True)
-def _neighbour_key(p, vs, k):
-    """Packed key of the one neighbouring root to search: the face nearest to p among those beyond
-    the quarter length of its own root k (modified in place); -1 when p is in the central part."""
+def _neighbour_key(points, i, vs, k):
+    """Packed key of the one neighbouring root to search: the face nearest to point i among those beyond
+    the quarter length of its own root k (modified in place); -1 when the point is in the central part."""
     q = vs / 4.0
     axis = -1
     step = 0
     margin = 1e300
     for a in range(3):
-        d = p[a] - (k[a] + 0.5) * vs
+        d = points[i, a] - (k[a] + 0.5) * vs
         if d > q and 0.5 * vs - d < margin:
             margin = 0.5 * vs - d
             axis = a
@@ -796,11 +798,10 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
     last_key = np.int64(-2)
     last_root = np.int64(-1)
     for i in range(N):
-        p = points[i]
         key = np.int64(-1)
-        if np.isfinite(p[0]) and np.isfinite(p[1]) and np.isfinite(p[2]):
+        if np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2]):
             for a in range(3):
-                k[a] = root_index(p[a], vs)
+                k[a] = root_index(points[i, a], vs)
             key = pack_key(k[0], k[1], k[2])
         if key < 0:
             roots[i] = -2
@@ -828,10 +829,9 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
             root = roots[i]
             if root == -2:
                 continue
-            p = points[i]
             if root >= 0:
                 b, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
-                                                   p_cov, n_view, n_flags, root, p, covs[i], fp,
+                                                   p_cov, n_view, n_flags, root, points, covs, i, fp,
                                                    use_sensor, sensor, stack, av, nv)
                 best[i] = b
                 residual[i] = r
@@ -839,8 +839,8 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
             roots[i] = -2
             if best[i] < 0:
                 for a in range(3):
-                    kb[a] = root_index(p[a], vs)
-                keys2[i] = _neighbour_key(p, vs, kb)
+                    kb[a] = root_index(points[i, a], vs)
+                keys2[i] = _neighbour_key(points, i, vs, kb)
     # phase 3 (serial): neighbour roots
     for i in range(N):
         key2 = keys2[i]
@@ -855,8 +855,8 @@ def associate_kernel(S, D, fp, ip, points, covs, use_sensor, sensor,
         for i in range(blk * _ASSOC_BLOCK, min(N, (blk + 1) * _ASSOC_BLOCK)):
             if roots[i] >= 0:
                 b, r, s2, sc = _best_plane_in_tree(n_state, n_child, p_center, p_evals, p_evecs,
-                                                   p_cov, n_view, n_flags, roots[i], points[i],
-                                                   covs[i], fp, use_sensor, sensor, stack, av, nv)
+                                                   p_cov, n_view, n_flags, roots[i], points, covs, i, fp,
+                                                   use_sensor, sensor, stack, av, nv)
                 best[i] = b
                 residual[i] = r
                 sigma2[i] = s2
