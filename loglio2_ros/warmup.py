@@ -76,6 +76,8 @@ def _warm_plane_callees() -> None:
                                           S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
     plane.plane_lufa_step_nb(np.int64(9), S["c"][0], S["A"][0], S["ev"][0], S["U"][0], S["C6"][0],
                              S["eigvar"][0], pts[0], covs[0], 1e-3, 1e-3)
+    plane.plane_apply_rigorous_idx_nb(pts, covs, np.arange(8, dtype=np.int64), np.int64(8), S["c"][0], S["A"][0],
+                                      S["ev"][0], S["U"][0], S["C6"][0], S["eigvar"][0])  # the line fallback
 
 
 def _cache_is_cold() -> bool:
@@ -100,7 +102,7 @@ def start_background_warmup():
     if not _cache_is_cold():
         _started = False
         return None
-    env = dict(os.environ, **{_ENV_OFF: "1"})  # the helper must not start helpers of its own
+    env = dict(os.environ, **{_ENV_OFF: "helper"})  # the helper must not start helpers of its own
     try:
         _started = subprocess.Popen([sys.executable, "-m", "loglio2_ros.warmup"], env=env,
                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -122,5 +124,22 @@ def _stop(proc) -> None:
             proc.kill()
 
 
+def _exit_with_parent() -> None:
+    """In the helper: leave as soon as the process that started it is gone (killed without its atexit)."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 if __name__ == "__main__":
+    if os.environ.get(_ENV_OFF) == "helper":
+        _exit_with_parent()
     warm_back_half()

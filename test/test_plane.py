@@ -73,7 +73,7 @@ def test_rigorous_from_moments_equals_the_traversal(seed):
     """The O(1) recompute from the five moments equals the O(n) sums of eqs. (11), (13) to rounding, for thin and
     thick patches, 6..900 points, origins near and 20 m away, and keeps the eigenvector signs of the state."""
     rng = np.random.default_rng(seed)
-    for n, noise in ((6, 0.03), (40, 0.001), (900, 0.03), (300, 0.3)):
+    for n, noise in ((6, 0.03), (41, 0.001), (900, 0.03), (301, 0.3)):
         P, C = _patch(rng, n, noise=noise)
         origin = P.mean(0) + rng.uniform(-0.8, 0.8, 3) if n % 2 == 0 else np.zeros(3)
         moms = np.zeros((2, MOM_SIZE))

@@ -42,3 +42,40 @@ def test_not_started_when_disabled_or_twice(monkeypatch):
     monkeypatch.setattr(warmup, "_cache_is_cold", lambda: False)  # warm cache: nothing to do
     assert warmup.start_background_warmup() is None and warmup._started is False
     assert warmup.start_background_warmup() is None  # once per process
+
+
+def test_helper_is_stopped_at_exit_and_leaves_with_its_parent(tmp_path):
+    """The parent's exit stops the helper (atexit); a parent killed outright leaves no helper behind either."""
+    import signal
+    import time
+
+    code = ("import os, sys, time\n"
+            "from loglio2_ros import warmup\n"
+            "warmup._cache_is_cold = lambda: True\n"
+            "p = warmup.start_background_warmup()\n"
+            "print(p.pid, flush=True)\n"
+            "time.sleep(float(sys.argv[1]))\n")
+    env = {k: v for k, v in os.environ.items() if k != "LOGLIO2_NO_BACKGROUND_JIT"}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path)
+    for how in ("exit", "kill"):
+        parent = subprocess.Popen([sys.executable, "-c", code, "0.5" if how == "exit" else "60"], env=env,
+                                  stdout=subprocess.PIPE, text=True)
+        child = int(parent.stdout.readline())
+        if how == "kill":
+            time.sleep(0.5)
+            parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 5.0:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            try:  # reap it if it is our grandchild turned zombie under a subreaper
+                os.waitpid(child, os.WNOHANG)
+            except ChildProcessError:
+                pass
+            time.sleep(0.1)
+        else:
+            os.kill(child, signal.SIGKILL)
+            raise AssertionError(f"helper {child} still running {how=}")

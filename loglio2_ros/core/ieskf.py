@@ -353,7 +353,7 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     the translation-type weak directions of the information without flagged rows (the caller's selection
     axis for the next scan); info['n_aligned_rows']; 'degenerate' is also judged without flagged rows (the
     geometry is degenerate; the flagged rows are the remedy). Measured on the simulated 60 s hdl32 tunnel
-    (with the pipeline's feature map and zero-velocity updates): ATE 34.6 -> 0.12 m (seed 0), 0.25 m (seed 1).
+    (with the pipeline's feature map and zero-velocity updates): ATE 34.6 -> 0.12 m (seed 0), 0.27 m (seed 1).
 
     Fewer than `min_effective` rows at the first iteration: nothing is changed (copies of state and P are
     returned, info['skipped'] = True, info['degenerate'] = True). If the rows fall below `min_effective`

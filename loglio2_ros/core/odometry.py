@@ -15,7 +15,7 @@ degeneracy-aware point selection: once an update reports a weak axis, the undist
 whose Ring FALS normal lies along it go to a small feature map (`_AxisFeatures`, their own local planes: the
 faces concerned, e.g. a wall cabinet's end, are thinner than a leaf voxel of the map), and the next scans'
 such points are associated with those planes; their rows keep their information along the axis. Measured,
-simulated hdl32 tunnel, 60 s, SE(3)-aligned ATE: 34.6 m -> 0.12 m (seed 0), 0.25 m (seed 1), 0.29 m (seed 2).
+simulated hdl32 tunnel, 60 s, SE(3)-aligned ATE: 34.6 m -> 0.12 m (seed 0), 0.27 m (seed 1), 0.29 m (seed 2).
 Scenes without a weak axis never select such points.
 """
 from __future__ import annotations
@@ -51,6 +51,8 @@ STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_
 
 ZUPT_SIGMA = 0.01  # m/s, zero-velocity pseudo-measurement at the initial rest
 ZUPT_MOTION = 0.05  # m, a LiDAR position correction this large in one scan ends the rest (0.5 m/s at 10 Hz)
+ZUPT_MAX_DISPLACEMENT = 0.1  # m from the initial position: ends the rest
+ZUPT_MAX_S = 10.0  # s after initialisation: the rest ends (bounds the harm when a constant-velocity start fools both)
 # degeneracy-aware point selection (see `_AxisFeatures`)
 FEATURE_NORMAL_MIN = 0.6  # |n . a| of a point's Ring FALS normal with a weak axis a to be a candidate
 FEATURE_RADIUS = 0.5  # m, neighbourhood of a candidate in the feature map
@@ -387,7 +389,8 @@ class Pipeline:
                 self.counters["scans_init_wait"] += 1
                 return None
             self.state, self.P, self._acc_scale = self._initializer.initialise()
-            self._at_rest = not moving
+            self._at_rest = not moving  # a reset is a clean restart: the guards of `_rest_update` end a false rest
+            self._rest_origin = (self.state.p.copy(), scan_end)
             self._last_sample = self._initializer.last_sample
             self._t_last = scan_end
             pts_l = ps.points  # at rest: no undistortion needed for the first map
@@ -444,12 +447,7 @@ class Pipeline:
             self.counters["degenerate_scans"] += 1
         self.counters["axis_feature_rows"] += int(info.get("n_aligned_rows", 0))
         if self._at_rest:  # after the LiDAR update: a sensor moving smoothly looks static to the IMU, not to the LiDAR
-            jump = float(np.linalg.norm(state.p - p_prior))
-            if jump > ZUPT_MOTION:
-                self._at_rest = False
-                log.info("LiDAR correction of %.2f m in one scan: the sensor is moving, zero-velocity updates end", jump)
-            else:
-                state, P = self._zero_velocity(state, P, imu, scan_end)
+            state, P = self._rest_update(state, P, imu, p_prior, scan_end)
 
         # --- divergence guard
         if not ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
@@ -505,18 +503,32 @@ class Pipeline:
         self._init_n += len(imu)
         return moving
 
-    def _zero_velocity(self, state, P, imu: ImuSamples, t: float):
-        """Initial rest: v = 0 pseudo-measurements until the IMU first shows motion (then never again).
+    def _rest_update(self, state, P, imu: ImuSamples, p_prior, t: float):
+        """Start-up rest: a v = 0 pseudo-measurement per scan while the sensor has not moved (then never again).
 
-        The initialiser assumes rest; as long as the IMU keeps agreeing (`_init_batch_moving` against the means
-        of all samples since the start) the sensor has not moved, and v = 0 turns the integration error of the
-        first 0.1 s gravity estimate into a correction of g and b_a. Only the initial window: later a constant
-        velocity looks the same as rest to an IMU.
+        The initialiser assumes rest; v = 0 turns the integration error of the first 0.1 s gravity estimate into a
+        correction of g and b_a. The rest ends for good when the IMU shows motion (`_init_batch_moving` against
+        the means of all samples since the start), when the LiDAR corrects the position by more than ZUPT_MOTION
+        in one scan or has moved it ZUPT_MAX_DISPLACEMENT from the start (a smooth or constant-velocity start looks
+        static to an IMU, not to the LiDAR), and ZUPT_MAX_S after initialisation at the latest (a constant-velocity
+        start along a degenerate axis fools both).
         """
-        if len(imu) == 0 or self._init_batch_moving(imu):
-            if len(imu):
-                self._at_rest = False
-                log.info("motion after %.2f s at rest: zero-velocity updates end", self._init_span())
+        p0, t0 = self._rest_origin
+        jump = float(np.linalg.norm(state.p - p_prior))
+        why = None
+        if len(imu) and self._init_batch_moving(imu):
+            why = "the IMU shows motion after %.2f s at rest" % self._init_span()
+        elif jump > ZUPT_MOTION:
+            why = "LiDAR correction of %.2f m in one scan" % jump
+        elif np.linalg.norm(state.p - p0) > ZUPT_MAX_DISPLACEMENT:
+            why = "moved %.2f m since initialisation" % np.linalg.norm(state.p - p0)
+        elif t - t0 > ZUPT_MAX_S:
+            why = "%.0f s since initialisation" % ZUPT_MAX_S
+        if why is not None:
+            self._at_rest = False
+            log.info("%s: zero-velocity updates end", why)
+            return state, P
+        if len(imu) == 0:
             return state, P
         self.counters["zero_velocity_updates"] += 1
         return ieskf.zero_velocity_update(state, P, ZUPT_SIGMA)

@@ -32,7 +32,7 @@ _GAP_REL = 1e-12  # eigen-gaps below this (relative to lambda_max) are clamped: 
 def _inv_gap(l1, lm, l3):
     """1 / (lambda_1 - lambda_m), clamped away from 0 (lambda_1 <= lambda_m)."""
     g = l1 - lm
-    tiny = _GAP_REL * max(abs(l3), 1e-300)
+    tiny = _GAP_REL * max(abs(l3), 1e-100)  # a floor that keeps 1/gap^2 finite (no inf * 0 = NaN)
     if g > -tiny:
         g = -tiny
     return 1.0 / g
@@ -391,6 +391,10 @@ _M_X, _M_XX, _M_S, _M_XS, _M_XXS = 0, 3, 9, 15, 33
 # scratch of the recompute: q, C1, C2, P, F, N2|N3
 _W_Q, _W_C1, _W_C2, _W_P, _W_F, _W_N = 0, 3, 21, 57, 93, 111
 MOM_WS = 117  # scratch length of `plane_apply_rigorous_moments_nb`
+# The moments form carries a cancellation error of ~eps |x|^2 |Sigma| in the centred sums, which the normal's
+# Jacobian divides by the eigen-gaps: when lambda_2 - lambda_1 <= MOM_GAP_MIN (lambda_3 + |q - o|^2) (points
+# (nearly) on a line) it is no longer negligible and callers recompute by traversal (`moments_reliable`).
+MOM_GAP_MIN = 1e-9
 
 
 @njit(cache=True, nogil=True)
@@ -406,8 +410,9 @@ def plane_moments_add_nb(moms, row, x0, x1, x2, s00, s01, s02, s11, s12, s22):
     """Add the point x = p - origin with the symmetric covariance (s00, s01, s02, s11, s12, s22) to the moment
     vector moms[row] (moms: (M, MOM_SIZE)) in place. Scalars and a row index, no array views: this runs once per
     point inserted in the map."""
+    x0, x1, x2 = float(x0), float(x1), float(x2)
     xx = (x0 * x0, x0 * x1, x0 * x2, x1 * x1, x1 * x2, x2 * x2)
-    sv = (s00, s01, s02, s11, s12, s22)
+    sv = (float(s00), float(s01), float(s02), float(s11), float(s12), float(s22))
     moms[row, _M_X] += x0
     moms[row, _M_X + 1] += x1
     moms[row, _M_X + 2] += x2
@@ -476,9 +481,9 @@ def _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eig
     # E(jk; l, m) = sum_i c_j c_k u_l^T Sigma_i u_m = _uSu(ws, _W_P + 6 * pair(j, k), U, l, m)
     P00, P01, P02, P11, P12, P22 = _W_P, _W_P + 6, _W_P + 12, _W_P + 18, _W_P + 24, _W_P + 30
     f = 4.0 / (nf * nf)
-    eigvar[0] = f * _uSu(ws, P00, U, 0, 0)  # eq. (11)
-    eigvar[1] = f * _uSu(ws, P11, U, 1, 1)
-    eigvar[2] = f * _uSu(ws, P22, U, 2, 2)
+    eigvar[0] = max(0.0, f * _uSu(ws, P00, U, 0, 0))  # eq. (11); >= 0 also under cancellation
+    eigvar[1] = max(0.0, f * _uSu(ws, P11, U, 1, 1))
+    eigvar[2] = max(0.0, f * _uSu(ws, P22, U, 2, 2))
     # eq. (13), the same sums as `_rigorous_from_center_nb`
     M22 = (_uSu(ws, P00, U, 1, 1) + 2.0 * _uSu(ws, P01, U, 0, 1) + _uSu(ws, P11, U, 0, 0)) * ig2 * ig2
     M33 = (_uSu(ws, P00, U, 2, 2) + 2.0 * _uSu(ws, P02, U, 0, 2) + _uSu(ws, P22, U, 0, 0)) * ig3 * ig3
@@ -502,6 +507,15 @@ def _rigorous_from_moments_nb(mom, n, origin, center, A, evals, evecs, cov6, eig
 
 
 
+
+
+@njit(cache=True, nogil=True)
+def moments_reliable(evals, center, origin):
+    """Whether a recompute from moments is accurate for this decomposition (see MOM_GAP_MIN)."""
+    d2 = 0.0
+    for a in range(3):
+        d2 += (center[a] - origin[a]) ** 2
+    return evals[1] - evals[0] > MOM_GAP_MIN * (evals[2] + d2)
 
 
 @njit(cache=True, nogil=True)

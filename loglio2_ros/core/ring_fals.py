@@ -459,13 +459,6 @@ def _med25(p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15,
 
 
 @njit(cache=True, nogil=True)
-def _median25(a):
-    """Median of a[0:25] (`_med25`)."""
-    return _med25(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
-                  a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24])
-
-
-@njit(cache=True, nogil=True)
 def _median_rows(V, n, med):
     """med[l] = median of V[0:25, l] for l < n: one lane per column, vectorised (4 lanes per AVX2 op)."""
     for l in range(n):
@@ -475,68 +468,8 @@ def _median_rows(V, n, med):
 
 
 @njit(cache=True, nogil=True)
-def _median_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
-    """Median normal of pixel (r, c) into out[i] (see `_median_filter`)."""
-    R = nrm.shape[0]
-    C = nrm.shape[1]
-    if not np.isfinite(nrm[r, c, 0]):
-        out[i, 0] = np.nan
-        out[i, 1] = np.nan
-        out[i, 2] = np.nan
-        return
-    cnt = 0
-    for dr in range(-half, half + 1):
-        rr = r + dr
-        if rr < 0 or rr >= R:
-            continue
-        for dc in range(-half, half + 1):
-            cc = c + dc
-            if cc < 0:
-                cc += C
-            elif cc >= C:
-                cc -= C
-            x = nrm[rr, cc, 0]
-            if np.isfinite(x):
-                buf0[cnt] = x
-                buf1[cnt] = nrm[rr, cc, 1]
-                buf2[cnt] = nrm[rr, cc, 2]
-                cnt += 1
-    if cnt % 2 == 0:
-        buf0[cnt] = nrm[r, c, 0]
-        buf1[cnt] = nrm[r, c, 1]
-        buf2[cnt] = nrm[r, c, 2]
-        cnt += 1
-    if half == 2:
-        pad = 25 - cnt  # even
-        for q in range(pad // 2):
-            buf0[cnt + q] = -2.0
-            buf1[cnt + q] = -2.0
-            buf2[cnt + q] = -2.0
-            buf0[cnt + pad // 2 + q] = 2.0
-            buf1[cnt + pad // 2 + q] = 2.0
-            buf2[cnt + pad // 2 + q] = 2.0
-        m0 = _median25(buf0)
-        m1 = _median25(buf1)
-        m2 = _median25(buf2)
-    else:
-        k = (cnt - 1) // 2
-        m0 = _select(buf0, cnt, k)
-        m1 = _select(buf1, cnt, k)
-        m2 = _select(buf2, cnt, k)
-    s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-    if s < 1e-6:
-        out[i, 0] = np.nan
-        out[i, 1] = np.nan
-        out[i, 2] = np.nan
-    else:
-        out[i, 0] = m0 / s
-        out[i, 1] = m1 / s
-        out[i, 2] = m2 / s
-
-
-@njit(cache=True, nogil=True)
 def _median_select_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
-    """`_median_one` by selection for any window size (the same medians, without the 25-network copy)."""
+    """Median normal of pixel (r, c) into out[i] by selection, any window size (see `_median_filter`)."""
     R = nrm.shape[0]
     C = nrm.shape[1]
     cnt = 0
@@ -582,8 +515,8 @@ def _median_filter(nrm, half, out):
 
     Only pixels that have a normal get one; horizontal wrap-around, rows clipped. With an even
     number of valid normals the centre pixel is counted twice (odd count, a centre-weighted
-    median). The 5 x 5 case pads to 25 values with equal numbers of -2 / +2 (outside [-1, 1], so
-    the median is unchanged) and uses the median network; other sizes use selection.
+    median). By selection (`_median_select_one`); the pipeline's `_median_gather` computes the same medians
+    at the points' pixels only.
     """
     R = nrm.shape[0]
     C = nrm.shape[1]
@@ -594,7 +527,10 @@ def _median_filter(nrm, half, out):
     flat = out.reshape(R * C, 3)
     for r in range(R):
         for c in range(C):
-            _median_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
+            if np.isfinite(nrm[r, c, 0]):
+                _median_select_one(nrm, r, c, half, buf0, buf1, buf2, flat, r * C + c)
+            else:
+                flat[r * C + c, :] = np.nan
 
 
 _LANE_POINTS = 64  # points per vectorised median batch: V (25, 3 x 64) float64 = 38 KB stays in L1
@@ -609,7 +545,7 @@ def _median_block(nrmp, pix, i0, i1, out):
     (`_median_rows`, vectorised). Each window is gathered into its 25 fixed slots without branches: a
     valid normal as it is, an empty pixel (the NaN rows of nrmp beyond the image edge included) as -2 and
     +2 in turn, and when their number is odd the last one becomes the centre. That is the multiset of
-    `_median_one` (valid normals, the centre twice when their number is even, equal numbers of -2 / +2
+    `_median_select_one` (valid normals, the centre twice when their number is even, equal numbers of -2 / +2
     outside [-1, 1]), so the medians are identical. Other window sizes: `_median_gather_select`."""
     C = nrmp.shape[1]
     flat = nrmp.reshape(nrmp.shape[0] * C * 3)

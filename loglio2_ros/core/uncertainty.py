@@ -289,7 +289,6 @@ def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_
         r12 = w2 * m02 - w0 * m22
         r20 = -w1 * m00 + w0 * m01
         r21 = -w1 * m01 + w0 * m11
-        r22 = -w1 * m02 + w0 * m12
         o[0] += -r01 * w2 + r02 * w1
         o[1] += r00 * w2 - r02 * w0
         o[2] += -r00 * w1 + r01 * w0
