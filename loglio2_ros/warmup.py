@@ -2,9 +2,9 @@
 
 With a cold numba cache the first scans of a fresh process wait for the compilation of every kernel, one after
 the other (numba compiles under a global lock, so threads cannot share the work). `start_background_warmup`
-starts one helper process that compiles, into the same on-disk cache, the kernels the pipeline needs from its
-second scan on (IMU, downsampling, covariances, association) while this process compiles the front (Ring FALS,
-pre-processing, map insertion) as the first scan reaches it; when this process gets to a kernel the helper has
+starts one helper process that compiles, into the same on-disk cache, the plane kernels map insertion calls and
+the kernels the pipeline first needs at its second scan (IMU, association, covariances, downsampling) while
+this process compiles those of the first scan (Ring FALS, pre-processing, map insertion) as it reaches them; when this process gets to a kernel the helper has
 finished, numba loads it from the cache (cache files are written atomically). With a warm cache the helper
 is not started. It is skipped when numba's JIT is disabled or LOGLIO2_NO_BACKGROUND_JIT is set, and stopped when this
 process exits.
@@ -26,12 +26,12 @@ _started = None
 
 
 def warm_back_half() -> None:
-    """Call, once, the kernels the pipeline needs later than its first scan's insertion, roughly in the order it
-    needs them: the plane kernels that insertion and refits call, pruning, IMU propagation and undistortion,
-    downsampling, point and world covariances, association, the point-to-plane Jacobian, the state difference.
-    Through the pipeline's own Python wrappers (they normalise dtypes and layouts, so the compiled signatures are
-    the pipeline's). The first scan's kernels (Ring FALS, pre-processing, map insertion) are left to the main
-    process, which reaches them at once."""
+    """Call, once, through the pipeline's own wrappers (they normalise dtypes and layouts, so the compiled
+    signatures are the pipeline's): the plane kernels that map insertion and refits call (the main process
+    reaches those kernels a few seconds in and then finds their heaviest callees cached), then the kernels the
+    pipeline first needs at its second scan: IMU propagation and undistortion, association, world and point
+    covariances, downsampling, the point-to-plane Jacobian, the state difference. Ring FALS, pre-processing and
+    the map kernels themselves are the main process's (it needs them at once)."""
     from loglio2_ros.core import ieskf, preprocess
     from loglio2_ros.core.imu import process_noise, propagate, undistort
     from loglio2_ros.core.measurements import ImuSamples
@@ -39,45 +39,42 @@ def warm_back_half() -> None:
     from loglio2_ros.core.voxel_map import VoxelMap
 
     _warm_plane_callees()
-    vm = VoxelMap()
-    vm.prune(np.zeros(3), force=True)  # the first scan's map update prunes: wanted early
     rng = np.random.default_rng(0)
     n = 64
     pts = np.c_[rng.uniform(0.1, 1.5, n), rng.uniform(0.1, 1.5, n), np.full(n, 0.3)] + [5.0, 0.0, 0.0]
     times = np.linspace(0.0, 0.1, n)
     normals = np.tile([0.0, 0.0, 1.0], (n, 1))
     eye = np.eye(3)
+    cov = np.tile(np.eye(3) * 1e-4, (n, 1, 1))
     t = np.linspace(0.0, 0.1, 21)
     imu = ImuSamples(t, np.zeros((21, 3)), np.tile([0.0, 0.0, 9.81], (21, 1)))
     state, P, traj = propagate(ieskf.State(), np.eye(ieskf.DIM) * 1e-4, imu, 0.0, 0.1,
                                process_noise(1e-3, 1e-2, 1e-5, 1e-4), 1.0)
     undistort(pts, times, 0.0, traj, eye, np.zeros(3))
-    preprocess.voxel_downsample(pts, times, normals, 0.4)
-    cov = point_covariance(pts, 0.04, 1e-3)
+    VoxelMap().associate(pts, cov, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map will do
+    world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
     point_covariance(pts, 0.04, 1e-3, plane_normals=normals, point_normals=normals, roughness_eta=0.005,
                      incident_scale=0.5, incident_max=0.005)
-    cov_w = world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
-    vm.associate(pts, cov_w, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map: compiling needs no planes
+    preprocess.voxel_downsample(pts, times, normals, 0.4)
     ieskf.point_to_plane_jacobian(eye, np.zeros(3), pts, normals)
     state.boxplus(state.boxminus(ieskf.State()))
 
 
 def _warm_plane_callees() -> None:
-    """The (not inlined) plane kernels that map insertion and refits call, with the argument types they get there (rows of the
-    map's structure-of-arrays: 1-D / 2-D C views, int64 counts, float64 thresholds). They are compiled (and
-    cached) through their own dispatchers, so the main process's insert_points / process_dirty find them."""
+    """The (not inlined) plane kernels that map insertion and refits call, with the argument types they get there
+    (rows of the map's structure-of-arrays: 1-D / 2-D C views, int64 counts, float64 thresholds), compiled and
+    cached through their own dispatchers: the LUFA step first (insertion needs it first), then the moments
+    recompute."""
     from loglio2_ros.core import plane
 
     S = {name: np.zeros((2,) + shape) for name, shape in (("c", (3,)), ("A", (3, 3)), ("ev", (3,)), ("U", (3, 3)),
                                                           ("C6", (6, 6)), ("eigvar", (3,)), ("mom", (plane.MOM_SIZE,)))}
     pts = np.random.default_rng(1).normal(size=(8, 3)) * [1.0, 1.0, 0.01]
     covs = np.tile(np.eye(3) * 1e-4, (8, 1, 1))
-    plane.plane_apply_rigorous_moments_nb(S["mom"][0], np.int64(8), S["c"][1], S["c"][0], S["A"][0], S["ev"][0],
-                                          S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
     plane.plane_lufa_step_nb(np.int64(9), S["c"][0], S["A"][0], S["ev"][0], S["U"][0], S["C6"][0],
                              S["eigvar"][0], pts[0], covs[0], 1e-3, 1e-3)
-    plane.plane_apply_rigorous_idx_nb(pts, covs, np.arange(8, dtype=np.int64), np.int64(8), S["c"][0], S["A"][0],
-                                      S["ev"][0], S["U"][0], S["C6"][0], S["eigvar"][0])  # the line fallback
+    plane.plane_apply_rigorous_moments_nb(S["mom"][0], np.int64(8), S["c"][1], S["c"][0], S["A"][0], S["ev"][0],
+                                          S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
 
 
 def _cache_is_cold() -> bool:

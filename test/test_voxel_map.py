@@ -230,19 +230,25 @@ def test_rigorous_planes_equal_the_traversal_of_their_points(offset):
         np.testing.assert_allclose(pl["eigvar"][i], eigvar, rtol=1e-6, atol=1e-9 * eigvar.max())
 
 
-def test_points_on_a_line_fall_back_to_the_traversal():
-    """Points (nearly) on a line: the moments form would divide its cancellation error by a vanishing eigen-gap
-    (cov6 ~1e3 instead of ~1e-4); the map recomputes such a voxel by traversal and matches the O(n) form."""
+def test_points_on_a_line_make_no_plane():
+    """Points on a line determine no plane (and the moments form would divide its rounding by their vanishing
+    eigen-gap, cov6 ~1e3 instead of ~1e-4): the voxel is not taken for a plane; the same points with a second
+    direction are."""
     rng = np.random.default_rng(5)
     t = rng.uniform(0.1, 1.5, 12)
     line = np.c_[t, 0.3 + 0.2 * t, np.full(12, 0.7)]
     covs = np.tile(np.eye(3) * 1e-6, (12, 1, 1))
-    vm = VoxelMap(mode="rigorous", update_size_threshold=0)
-    vm.update(line, covs, sensor_pos=np.array([0.8, 0.8, 3.0]))
-    pl = vm.planes()
-    assert pl["id"].size == 1
-    q, evals, cov6, eigvar = _traversal(line, covs, pl["normal"][0])
-    assert np.all(np.isfinite(pl["cov6"][0])) and np.all(pl["eigvar"][0] >= 0)
+    sensor = np.array([0.8, 0.8, 3.0])
+    vm = VoxelMap(mode="rigorous", update_size_threshold=0, max_layer=0)
+    vm.update(line, covs, sensor_pos=sensor)
+    assert vm.planes()["id"].size == 0 and vm.stats()["points_absorbed"] == 12
+    patch = line.copy()
+    patch[::2, 1] += 0.3  # a second in-plane direction: the horizontal plane z = 0.7
+    vm2 = VoxelMap(mode="rigorous", update_size_threshold=0, max_layer=0)
+    vm2.update(patch, covs, sensor_pos=sensor)
+    pl = vm2.planes()
+    assert pl["id"].size == 1 and abs(pl["normal"][0, 2]) > 0.999999
+    q, evals, cov6, eigvar = _traversal(patch, covs, pl["normal"][0])
     np.testing.assert_allclose(pl["cov6"][0], cov6, rtol=1e-6, atol=1e-9 * np.abs(cov6).max())
 
 

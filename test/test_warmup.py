@@ -9,7 +9,6 @@ from loglio2_ros import warmup
 
 BACK_HALF = {  # kernels the helper owns: none of them may compile again in the main process
     "loglio2_ros.core.voxel_map_kernels.associate_kernel",
-    "loglio2_ros.core.voxel_map_kernels.prune_kernel",
     "loglio2_ros.core.uncertainty._world_cov_nb",
     "loglio2_ros.core.uncertainty._point_covariance_nb",
     "loglio2_ros.core.imu._propagate_nb",

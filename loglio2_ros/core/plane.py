@@ -38,7 +38,7 @@ def _inv_gap(l1, lm, l3):
     return 1.0 / g
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _welford_into(k, center, A, p, d):
     """Welford step in place for the k-th point p (k = new count): eqs. (6) and (8); d <- Delta = p - m^{k-1}."""
     for a in range(3):
@@ -61,7 +61,7 @@ def plane_welford_nb(k, center, A, p):
     return d
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _jacobi3(B, V):
     """Cyclic Jacobi on the symmetric 3x3 B in place (B <- P^T B P, diagonal on return), V <- V P."""
     for _sweep in range(50):
@@ -108,7 +108,7 @@ def plane_eigen_nb(A, evals, evecs):
     _eigen_ws_nb(A, evals, evecs, np.empty((4, 3, 3)))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _eigen_ws_nb(A, evals, evecs, ws):
     """`plane_eigen_nb` with caller-provided scratch ws (4, 3, 3) (no allocation)."""
     prev_set = False
@@ -392,8 +392,9 @@ _M_X, _M_XX, _M_S, _M_XS, _M_XXS = 0, 3, 9, 15, 33
 _W_Q, _W_C1, _W_C2, _W_P, _W_F, _W_N = 0, 3, 21, 57, 93, 111
 MOM_WS = 117  # scratch length of `plane_apply_rigorous_moments_nb`
 # The moments form carries a cancellation error of ~eps |x|^2 |Sigma| in the centred sums, which the normal's
-# Jacobian divides by the eigen-gaps: when lambda_2 - lambda_1 <= MOM_GAP_MIN (lambda_3 + |q - o|^2) (points
-# (nearly) on a line) it is no longer negligible and callers recompute by traversal (`moments_reliable`).
+# Jacobian divides by the eigen-gaps: when lambda_2 - lambda_1 <= MOM_GAP_MIN (lambda_3 + |q - o|^2) (points on a
+# line, to rounding) it is no longer negligible (`moments_reliable`). No plane is determined by such points: the
+# voxel map does not take them for one.
 MOM_GAP_MIN = 1e-9
 
 
@@ -532,14 +533,14 @@ def plane_apply_rigorous_moments_nb(mom, n, origin, center, A, evals, evecs, cov
 # ---------------------------------------------------------------------------------------------------
 # LUFA, eqs. (12), (14)-(20): O(1) per point
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _mm(X, Y, out):
     for a in range(3):
         for b in range(3):
             out[a, b] = X[a, 0] * Y[0, b] + X[a, 1] * Y[1, b] + X[a, 2] * Y[2, b]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _mmt(X, Y, out):
     """out = X Y^T"""
     for a in range(3):

@@ -24,9 +24,8 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 from loglio2_ros.core import plane as _plane
-from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, moments_reliable, plane_apply_rigorous_idx_nb,
-                                    plane_apply_rigorous_moments_nb, plane_flip_normal_nb, plane_lufa_step_nb,
-                                    plane_moments_add_nb)
+from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, moments_reliable, plane_apply_rigorous_moments_nb,
+                                    plane_flip_normal_nb, plane_lufa_step_nb, plane_moments_add_nb)
 
 log = logging.getLogger(__name__)
 
@@ -583,31 +582,13 @@ def _split(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, lps, nod
 
 
 @njit(cache=True, nogil=True)
-def _gather_slots(n_stored, n_head, c_next, node, buf_i):
-    """Pool slots of a node's stored points, in storage order, into buf_i; returns their number."""
-    n = n_stored[node]
-    c = n_head[node]
-    j = 0
-    while c >= 0 and j < n:
-        base = c * CHUNK
-        for s in range(min(CHUNK, n - j)):
-            buf_i[j] = base + s
-            j += 1
-        c = c_next[c]
-    return j
-
-
-@njit(cache=True, nogil=True)
-def _fit_dirty(S, C, dirty, lo, hi, n_max):
+def _fit_dirty(S, dirty, lo, hi):
     """Phase A of `process_dirty`: rigorous fit (eqs. (1), (11), (13)) of every live, unsplit dirty node in
-    dirty[lo:hi] with at least 3 points, from the node's moments (O(1) per node, no point read); by traversal of
-    its stored points when the moments form is not accurate for it (points on a line, `plane.moments_reliable`).
-    Decisions stay in phase B."""
+    dirty[lo:hi] with at least 3 points, from the node's moments (O(1) per node, no point read). Decisions
+    stay in phase B."""
     n_center = S[1]
     n_state = S[3]
     n_count = S[4]
-    n_stored = S[5]
-    n_head = S[6]
     p_center = S[12]
     p_A = S[13]
     p_evals = S[14]
@@ -616,9 +597,7 @@ def _fit_dirty(S, C, dirty, lo, hi, n_max):
     p_eigvar = S[17]
     n_flags = S[18]
     n_mom = S[20]
-    c_next, c_pts, c_cov = C[0], C[1], C[2]
     ws = np.empty(MOM_WS)
-    buf_i = np.empty(n_max + 1, dtype=np.int64)
     for t in range(lo, hi):
         node = dirty[t]
         if n_flags[node, F_ALIVE] == 0 or n_state[node] == SPLIT or n_count[node] < 3:
@@ -626,10 +605,6 @@ def _fit_dirty(S, C, dirty, lo, hi, n_max):
         # eigenvector signs kept continuous with the previous fit
         plane_apply_rigorous_moments_nb(n_mom[node], n_count[node], n_center[node], p_center[node], p_A[node],
                                         p_evals[node], p_evecs[node], p_cov[node], p_eigvar[node], ws)
-        if not moments_reliable(p_evals[node], p_center[node], n_center[node]) and n_stored[node] == n_count[node]:
-            n = _gather_slots(n_stored, n_head, c_next, node, buf_i)
-            plane_apply_rigorous_idx_nb(c_pts, c_cov, buf_i, n, p_center[node], p_A[node], p_evals[node],
-                                        p_evecs[node], p_cov[node], p_eigvar[node])
 
 
 @njit(cache=True, nogil=True)
@@ -654,7 +629,7 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
     while meta[M_DIRTY_POS] < meta[M_DIRTY_N]:
         if meta[M_FIT_POS] < meta[M_DIRTY_N]:
             # splits below appended children after the last fitted entry: fit those now
-            _fit_dirty(S, C, dirty, meta[M_FIT_POS], meta[M_DIRTY_N], n_max)
+            _fit_dirty(S, dirty, meta[M_FIT_POS], meta[M_DIRTY_N])
             meta[M_FIT_POS] = meta[M_DIRTY_N]
         free_n = meta[M_NODE_FREE] + NC - meta[M_NODE_HWM]
         free_c = meta[M_CHUNK_FREE] + CC - meta[M_CHUNK_HWM]
@@ -671,7 +646,9 @@ def process_dirty(S, C, meta, free_nodes, free_chunks, dirty, removed, ip, fp, l
         n_flags[node, F_FITTED] = 1
         n_lufa[node] = 0
         n_pending[node] = 0
-        if p_evals[node, 0] < planar_thr:
+        # planar: lambda_min below the threshold, and not points on a line (no plane through them is determined;
+        # the moments form would also divide its rounding by the vanishing gap, `plane.moments_reliable`)
+        if p_evals[node, 0] < planar_thr and moments_reliable(p_evals[node], p_center[node], n_center[node]):
             n_state[node] = PLANE
             _orient_plane(n_view, p_evecs, p_cov, node)
             n_flags[node, F_CHANGED] = 1
