@@ -370,31 +370,18 @@ def _merge_sort_by(k1, k2, order, n):
         while lo < n:
             mid = min(lo + width, n)
             hi = min(lo + 2 * width, n)
-            i, j, o = lo, mid, lo
-            while i < mid and j < hi:
-                if a_1[j] < a_1[i] or (a_1[j] == a_1[i] and a_2[j] < a_2[i]):
-                    b_i[o] = a_i[j]
-                    b_1[o] = a_1[j]
-                    b_2[o] = a_2[j]
+            i, j = lo, mid
+            for o in range(lo, hi):
+                # the right run's head only when strictly smaller: ties keep their order (stable)
+                if j < hi and (i >= mid or a_1[j] < a_1[i] or (a_1[j] == a_1[i] and a_2[j] < a_2[i])):
+                    src = j
                     j += 1
                 else:
-                    b_i[o] = a_i[i]
-                    b_1[o] = a_1[i]
-                    b_2[o] = a_2[i]
+                    src = i
                     i += 1
-                o += 1
-            while i < mid:
-                b_i[o] = a_i[i]
-                b_1[o] = a_1[i]
-                b_2[o] = a_2[i]
-                i += 1
-                o += 1
-            while j < hi:
-                b_i[o] = a_i[j]
-                b_1[o] = a_1[j]
-                b_2[o] = a_2[j]
-                j += 1
-                o += 1
+                b_i[o] = a_i[src]
+                b_1[o] = a_1[src]
+                b_2[o] = a_2[src]
             lo = hi
         a_i, b_i = b_i, a_i
         a_1, b_1 = b_1, a_1
