@@ -467,6 +467,20 @@ def _median_rows(V, n, med):
                         V[19, l], V[20, l], V[21, l], V[22, l], V[23, l], V[24, l])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _unit_or_nan(m0, m1, m2, out, o):
+    """out[o] = the median vector renormalised, NaN when it (nearly) vanishes (normals that disagree)."""
+    s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    if s < 1e-6:
+        out[o, 0] = np.nan
+        out[o, 1] = np.nan
+        out[o, 2] = np.nan
+    else:
+        out[o, 0] = m0 / s
+        out[o, 1] = m1 / s
+        out[o, 2] = m2 / s
+
+
 @njit(cache=True, nogil=True)
 def _median_select_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
     """Median normal of pixel (r, c) into out[i] by selection, any window size (see `_median_filter`)."""
@@ -498,15 +512,7 @@ def _median_select_one(nrm, r, c, half, buf0, buf1, buf2, out, i):
     m0 = _select(buf0, cnt, k)
     m1 = _select(buf1, cnt, k)
     m2 = _select(buf2, cnt, k)
-    s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-    if s < 1e-6:
-        out[i, 0] = np.nan
-        out[i, 1] = np.nan
-        out[i, 2] = np.nan
-    else:
-        out[i, 0] = m0 / s
-        out[i, 1] = m1 / s
-        out[i, 2] = m2 / s
+    _unit_or_nan(m0, m1, m2, out, i)
 
 
 @njit(cache=True, nogil=True)
@@ -599,16 +605,7 @@ def _median_block(nrmp, pix, i0, i1, out):
                 m0 = med[3 * j]
                 m1 = med[3 * j + 1]
                 m2 = med[3 * j + 2]
-                o = slot[j]
-                s = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-                if s < 1e-6:
-                    out[o, 0] = np.nan
-                    out[o, 1] = np.nan
-                    out[o, 2] = np.nan
-                else:
-                    out[o, 0] = m0 / s
-                    out[o, 1] = m1 / s
-                    out[o, 2] = m2 / s
+                _unit_or_nan(m0, m1, m2, out, slot[j])
             nf = 0
 
 
