@@ -143,6 +143,18 @@ def test_median_filter_reduces_noise():
     assert e5 < 0.5 * e1
 
 
+def _window_median(img, r, c, half):
+    """Slow form: per-channel np.median of the valid normals of the (2 half + 1)^2 window around (r, c) (rows
+    clipped, columns wrapped), the centre counted twice when their number is even."""
+    R, C = img.shape[:2]
+    vals = [img[rr, (c + dc) % C] for rr in range(max(0, r - half), min(R, r + half + 1))
+            for dc in range(-half, half + 1)]
+    vals = np.array([v for v in vals if np.isfinite(v[0])])
+    if len(vals) % 2 == 0:
+        vals = np.vstack([vals, img[r, c]])
+    return np.median(vals, axis=0)
+
+
 def test_median_filter_matches_numpy():
     """5x5 and 3x3 per-channel median over valid pixels vs np.median (centre counted twice when even)."""
     rng = np.random.default_rng(7)
@@ -158,12 +170,7 @@ def test_median_filter_matches_numpy():
                 if not np.isfinite(img[r, c, 0]):
                     assert np.all(np.isnan(out[r, c]))
                     continue
-                vals = [img[rr, (c + dc) % C] for rr in range(max(0, r - half), min(R, r + half + 1))
-                        for dc in range(-half, half + 1)]
-                vals = np.array([v for v in vals if np.isfinite(v[0])])
-                if len(vals) % 2 == 0:
-                    vals = np.vstack([vals, img[r, c]])
-                m = np.median(vals, axis=0)
+                m = _window_median(img, r, c, half)
                 np.testing.assert_allclose(out[r, c], m / np.linalg.norm(m), atol=1e-12)
 
 
@@ -328,12 +335,7 @@ def test_median_gather_lanes_match_numpy_with_holes_edges_and_seam():
             if not np.isfinite(img[r, c, 0]):
                 assert np.all(np.isnan(out[o]))
                 continue
-            vals = [img[rr, (c + dc) % C] for rr in range(max(0, r - half), min(R, r + half + 1))
-                    for dc in range(-half, half + 1)]
-            vals = np.array([v for v in vals if np.isfinite(v[0])])
-            if len(vals) % 2 == 0:
-                vals = np.vstack([vals, img[r, c]])
-            m = np.median(vals, axis=0)
+            m = _window_median(img, r, c, half)
             nrm = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])  # the kernel's operation order
             if nrm < 1e-6:
                 assert np.all(np.isnan(out[o]))
