@@ -1,13 +1,14 @@
-"""JIT warm-up on the second core: a helper process compiles the back half of the pipeline's kernels.
+"""JIT warm-up on the second core: a helper process compiles part of the pipeline's kernels.
 
 With a cold numba cache the first scans of a fresh process wait for the compilation of every kernel, one after
 the other (numba compiles under a global lock, so threads cannot share the work). `start_background_warmup`
 starts one helper process that compiles, into the same on-disk cache, the plane kernels map insertion calls and
 the kernels the pipeline first needs at its second scan (IMU, association, covariances, downsampling) while
-this process compiles those of the first scan (Ring FALS, pre-processing, map insertion) as it reaches them; when this process gets to a kernel the helper has
-finished, numba loads it from the cache (cache files are written atomically). With a warm cache the helper
-is not started. It is skipped when numba's JIT is disabled or LOGLIO2_NO_BACKGROUND_JIT is set, and stopped when this
-process exits.
+this process compiles those of the first scan (Ring FALS, pre-processing, map insertion) as it reaches them;
+when this process gets to a kernel the helper has finished, numba loads it from the cache (cache files are
+written atomically). With a warm cache the helper is not started. It is skipped when numba's JIT is disabled
+or LOGLIO2_NO_BACKGROUND_JIT is set, stopped when this process exits, and leaves by itself when this process
+is killed.
 
 `python -m loglio2_ros.warmup` runs the helper's work in the foreground (what the helper process runs).
 """
@@ -78,7 +79,8 @@ def _warm_plane_callees() -> None:
 
 
 def _cache_is_cold() -> bool:
-    """True unless numba's cache already holds the helper's last kernel (then the helper would only load)."""
+    """True unless numba's cache already holds one of the helper's heaviest kernels (the association): then the
+    cache is warm and the helper would only load."""
     from numba.core.config import DISABLE_JIT
     if DISABLE_JIT:
         return False
@@ -90,9 +92,8 @@ def _cache_is_cold() -> bool:
 
 
 def start_background_warmup():
-    """Start the helper process once per process (no-op when already started, when numba's JIT is disabled or
-    when the environment variable LOGLIO2_NO_BACKGROUND_JIT is set) and when the cache is already warm.
-    Returns the Popen or None."""
+    """Start the helper process, once per process; not when it was already started, when numba's JIT is
+    disabled, when LOGLIO2_NO_BACKGROUND_JIT is set or when the cache is warm. Returns the Popen or None."""
     global _started
     if _started is not None or os.environ.get(_ENV_OFF):
         return None
