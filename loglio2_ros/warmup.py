@@ -30,8 +30,9 @@ def warm_back_half() -> None:
     """Call, once, through the pipeline's own wrappers (they normalise dtypes and layouts, so the compiled
     signatures are the pipeline's): the plane kernels that map insertion and refits call (the main process
     reaches those kernels a few seconds in and then finds their heaviest callees cached), then the kernels the
-    pipeline first needs at its second scan: IMU propagation and undistortion, association, world and point
-    covariances, downsampling, the point-to-plane Jacobian, the state difference. Ring FALS, pre-processing and
+    pipeline first needs at its second scan, the one that takes longest to compile first: association, world
+    covariances, IMU propagation and undistortion, point covariances, downsampling, the point-to-plane
+    Jacobian, the state difference. Ring FALS, pre-processing and
     the map kernels themselves are the main process's (it needs them at once)."""
     from loglio2_ros.core import ieskf, preprocess
     from loglio2_ros.core.imu import process_noise, propagate, undistort
@@ -47,13 +48,13 @@ def warm_back_half() -> None:
     normals = np.tile([0.0, 0.0, 1.0], (n, 1))
     eye = np.eye(3)
     cov = np.tile(np.eye(3) * 1e-4, (n, 1, 1))
+    VoxelMap().associate(pts, cov, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map will do
+    world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
     t = np.linspace(0.0, 0.1, 21)
     imu = ImuSamples(t, np.zeros((21, 3)), np.tile([0.0, 0.0, 9.81], (21, 1)))
     state, P, traj = propagate(ieskf.State(), np.eye(ieskf.DIM) * 1e-4, imu, 0.0, 0.1,
                                process_noise(1e-3, 1e-2, 1e-5, 1e-4), 1.0)
     undistort(pts, times, 0.0, traj, eye, np.zeros(3))
-    VoxelMap().associate(pts, cov, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map will do
-    world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
     point_covariance(pts, 0.04, 1e-3, plane_normals=normals, point_normals=normals, roughness_eta=0.005,
                      incident_scale=0.5, incident_max=0.005)
     preprocess.voxel_downsample(pts, times, normals, 0.4)
@@ -65,7 +66,7 @@ def _warm_plane_callees() -> None:
     """The (not inlined) plane kernels that map insertion and refits call, with the argument types they get there
     (rows of the map's structure-of-arrays: 1-D / 2-D C views, int64 counts, float64 thresholds), compiled and
     cached through their own dispatchers: the LUFA step first (insertion needs it first), then the moments
-    recompute."""
+    recompute, the insertion-order sort and the split."""
     from loglio2_ros.core import plane
 
     S = {name: np.zeros((2,) + shape) for name, shape in (("c", (3,)), ("A", (3, 3)), ("ev", (3,)), ("U", (3, 3)),
@@ -76,6 +77,15 @@ def _warm_plane_callees() -> None:
                              S["eigvar"][0], pts[0], covs[0], 1e-3, 1e-3)
     plane.plane_apply_rigorous_moments_nb(S["mom"][0], np.int64(8), S["c"][1], S["c"][0], S["A"][0], S["ev"][0],
                                           S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
+    # the map kernels' own heavy callees: the insertion-order sort and the split (on a throwaway map's root)
+    from loglio2_ros.core import voxel_map_kernels as K
+    from loglio2_ros.core.voxel_map import VoxelMap
+
+    K._merge_sort_by(np.arange(4, dtype=np.int64), np.zeros(4), np.arange(4, dtype=np.int64), 4)
+    vm = VoxelMap()
+    node = K._alloc_node(vm._S, vm._meta, vm._nodes["free_nodes"], np.int64(0), 0.8, 0.8, 0.8)
+    K._split(vm._S, vm._chunks, vm._meta, vm._nodes["free_nodes"], vm._free_chunks, vm._nodes["dirty"],
+             vm._nodes["removed"], vm._ip, vm._fp, vm.layer_point_size, node)
 
 
 def _cache_is_cold() -> bool:
