@@ -177,8 +177,8 @@ def plane_flip_normal_nb(evecs, cov6):
 @njit(cache=True, nogil=True)
 def _rigorous_from_center_nb(points, covs, idx, n, center, evals, evecs, cov6, eigvar):
     """Accumulate eq. (11) and eq. (13) over the points points[idx[:n]] (covariances covs[idx[:n]]) for the
-    given decomposition into cov6, eigvar (overwritten). The index list lets the voxel map fit straight from
-    its point pool, without copying the points out.
+    given decomposition into cov6, eigvar (overwritten); the O(n) form the moments recompute is tested
+    against.
 
     Allocation-free: every accumulator and per-point temporary is a scalar (kept in registers), in the
     same order of floating-point operations as the array form it replaced (bit-identical)."""
@@ -333,14 +333,6 @@ def plane_rigorous_nb(points, covs):
 
 
 @njit(cache=True, nogil=True)
-def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
-    """Rigorous recompute into a plane state in place, keeping the eigenvector signs continuous with the
-    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh)."""
-    n = points.shape[0]
-    plane_apply_rigorous_idx_nb(points, covs, np.arange(n), n, center, A, evals, evecs, cov6, eigvar)
-
-
-@njit(cache=True, nogil=True)
 def _clear_keeping(evecs, prev):
     """prev <- evecs, evecs <- 0 (the eigen-solver then starts from the identity); True when evecs was set."""
     had = False
@@ -366,11 +358,13 @@ def _signs_continuous(evecs, cov6, prev):
 
 
 @njit(cache=True, nogil=True)
-def plane_apply_rigorous_idx_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar):
-    """`plane_apply_rigorous_nb` on the points points[idx[:n]] (rows of a point pool, in that order)."""
+def plane_apply_rigorous_nb(points, covs, center, A, evals, evecs, cov6, eigvar):
+    """Rigorous recompute into a plane state in place, keeping the eigenvector signs continuous with the
+    evecs already in the state (all-zero evecs: first fit, signs as returned by eigh)."""
+    n = points.shape[0]
     prev = np.empty((3, 3))
     had_prev = _clear_keeping(evecs, prev)
-    _rigorous_into_nb(points, covs, idx, n, center, A, evals, evecs, cov6, eigvar)
+    _rigorous_into_nb(points, covs, np.arange(n), n, center, A, evals, evecs, cov6, eigvar)
     if had_prev:
         _signs_continuous(evecs, cov6, prev)
 
