@@ -218,6 +218,16 @@ def _lever_scale(A):
     return np.r_[np.ones(3), np.full(3, 1.0 / L)]
 
 
+def _weak_subspace(A, ratio):
+    """The weak directions of a 6x6 information A over [p, theta], shared by the suppression, the frozen basis
+    and the reported weak axes: d = `_lever_scale(A)`, (lam ascending, V) = eig(D A D), and
+    weak = lam <= ratio x the largest (the largest floored at 1e-300 so a zero A makes every direction weak).
+    -> (d (6,), lam (6,), V (6, 6) columns, weak (6,) bool)."""
+    d = _lever_scale(A)
+    lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
+    return d, lam, V, lam <= ratio * max(lam[-1], 1e-300)
+
+
 def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0, keep=None, A_ref=None):
     """Degeneracy-aware information: along weak directions only aligned rows keep their information.
 
@@ -237,9 +247,7 @@ def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0
     -> (A', b', number of weak directions, number of rows that kept their information along W).
     """
     Aw = A if A_ref is None else A_ref
-    d = _lever_scale(Aw)
-    lam, V = np.linalg.eigh(Aw * d[:, None] * d[None, :])
-    weak = lam <= ratio * max(lam[-1], 1e-300)
+    d, lam, V, weak = _weak_subspace(Aw, ratio)
     n_weak = int(np.count_nonzero(weak))
     if n_weak == 0:
         return A, b, 0, 0
@@ -268,9 +276,7 @@ def weak_position_axes(A, ratio):
     A = np.asarray(A, dtype=np.float64)
     if not np.isfinite(A).all() or np.trace(A) <= 0:
         return np.zeros((0, 3))
-    d = _lever_scale(A)
-    lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
-    weak = lam <= ratio * max(lam[-1], 1e-300)
+    _, _, V, weak = _weak_subspace(A, ratio)
     if not weak.any():
         return np.zeros((0, 3))
     U, sv, _ = np.linalg.svd(V[:3, weak], full_matrices=False)
@@ -288,9 +294,7 @@ def _frozen_basis(A, ratio, R):
     exactly block-aligned, e.g. 0.012 on p_y), and with the large prior variance along the axis the update
     resolves mm residuals of those strong combinations by moving p (and v through Cov(p, v)) by decimetres.
     """
-    d = _lever_scale(A)
-    lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
-    weak = lam <= ratio * max(lam[-1], 1e-300)
+    _, _, V, weak = _weak_subspace(A, ratio)
     if not weak.any():
         return np.zeros((DIM, 0))
     W = V[:, weak]
