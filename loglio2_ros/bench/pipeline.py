@@ -2,7 +2,8 @@
 
 Prints (and writes as JSON): per-stage mean/p95 ms, scans per second, real-time factor, peak RSS; the JIT
 warm-up of a fresh process with a cold and with a warm numba cache (measured in subprocesses, so it is not
-hidden in the first scans); per-scan time vs points per scan (downsampling leaf 0.2-1.0 m) and vs elapsed time.
+hidden in the first scans); per-scan time vs points per scan (downsampling leaf 0.2-1.0 m) and vs elapsed time;
+the map update of each `odometry.mode` on one recording (LUFA vs the rigorous plane covariance, issue 4).
 """
 from __future__ import annotations
 
@@ -143,6 +144,34 @@ def run_once(rec, cfg: Config, skip: int = 3) -> dict:
     }
 
 
+# the paper's Table II, map update, single thread (ms): LOG-LIO2 19.13, LOG2-i 28.67, PV-LIO 37.98
+PAPER_MAP_UPDATE_MS = {"loglio2": 19.13, "log2i": 28.67, "pvlio": 37.98}
+
+
+def map_update_by_mode(rec, cfg: Config, modes=("loglio2", "log2i", "pvlio"), repeats: int = 2) -> dict:
+    """Map-update cost of each odometry mode on the same recording, the runs interleaved (mode order
+    repeated `repeats` times) so the machine's drift hits all modes alike.
+
+    -> {mode: {map_update_ms (mean over the runs of the per-scan mean), map_update_ms_runs, total_ms,
+    ate_rmse_m, lufa_steps, rigorous_updates}, "ratios": {"loglio2/log2i", "loglio2/pvlio"} (ours) and
+    "paper_ratios" (the same from Table II)}."""
+    runs: dict = {m: [] for m in modes}
+    for _ in range(repeats):
+        for m in modes:
+            runs[m].append(run_once(rec, cfg.replace(**{"odometry.mode": m})))
+    out: dict = {}
+    for m, rs in runs.items():
+        mu = [r["timing_ms"]["map_update"]["mean"] for r in rs]
+        out[m] = {"map_update_ms": float(np.mean(mu)), "map_update_ms_runs": mu,
+                  "total_ms": float(np.mean([r["timing_ms"]["total"]["mean"] for r in rs])),
+                  "ate_rmse_m": rs[-1]["ate_rmse_m"], "lufa_steps": rs[-1]["map"]["lufa_steps"],
+                  "rigorous_updates": rs[-1]["map"]["rigorous_updates"]}
+    pairs = [("loglio2", d) for d in ("log2i", "pvlio") if "loglio2" in out and d in out]
+    out["ratios"] = {f"{a}/{b}": out[a]["map_update_ms"] / out[b]["map_update_ms"] for a, b in pairs}
+    out["paper_ratios"] = {f"{a}/{b}": PAPER_MAP_UPDATE_MS[a] / PAPER_MAP_UPDATE_MS[b] for a, b in pairs}
+    return out
+
+
 def run_cli(args) -> int:
     from loglio2_ros.sim import generate
 
@@ -192,6 +221,13 @@ def run_cli(args) -> int:
                         "total_ms": r["timing_ms"]["total"]["mean"], "ate_rmse_m": r["ate_rmse_m"]})
     report["scaling_downsample"] = scaling
 
+    modes_s = 4.0 if quick else min(30.0, duration)
+    print(f"map update by mode: hdl32 street, {modes_s:.0f} s, each mode twice, interleaved ...", flush=True)
+    report["map_update_by_mode"] = map_update_by_mode(rec if modes_s == duration else
+                                                      generate("street", seed=0, duration=modes_s, lidar="hdl32"),
+                                                      cfg)
+    report["map_update_by_mode"]["duration_s"] = modes_s
+
     _print(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
@@ -212,6 +248,16 @@ def _print(report: dict) -> None:
     print("downsampling leaf -> points/scan, total ms, ATE:")
     for s in report["scaling_downsample"]:
         print(f"  {s['leaf_m']:.1f} m  {s['points_per_scan']:7.0f}  {s['total_ms']:6.1f} ms  {s['ate_rmse_m']:.3f} m")
+    bm = report["map_update_by_mode"]
+    print(f"map update by mode ({bm['duration_s']:.0f} s street), mean ms (runs), LUFA steps, rigorous refits, ATE:")
+    for mode in ("loglio2", "log2i", "pvlio"):
+        v = bm.get(mode)
+        if v:
+            runs = ", ".join(f"{x:.2f}" for x in v["map_update_ms_runs"])
+            print(f"  {mode:<8} {v['map_update_ms']:6.2f} ({runs})  {v['lufa_steps']:9d}  {v['rigorous_updates']:8d}"
+                  f"  {v['ate_rmse_m']:.3f} m")
+    for k, r in bm["ratios"].items():
+        print(f"  {k}: {r:.2f} (paper Table II, single thread: {bm['paper_ratios'][k]:.2f})")
     j = report["jit"]
     print(f"JIT warm-up: cold cache {j.get('cold_cache_s')}, warm cache {j.get('warm_cache_s')} s")
 
