@@ -140,13 +140,11 @@ class UserError(Exception):
 def _dispatch(args, parser) -> int:
     from loglio2_ros.core.config import ConfigError
 
-    expected = [ConfigError]
-    try:
-        from loglio2_ros.io.bags import BagError
-        from loglio2_ros.io.trajectory import TrajectoryError
-        expected += [BagError, TrajectoryError]
-    except ImportError:  # pragma: no cover - only while io is being written
-        pass
+    from loglio2_ros.io.bags import BagError
+    from loglio2_ros.io.trajectory import TrajectoryError
+    from loglio2_ros.ros.replay import ReplayError  # rclpy is imported only when a node replay starts
+
+    expected = (ConfigError, BagError, TrajectoryError, ReplayError)
     try:
         if args.command == "demo":
             from loglio2_ros.replay import run_demo
@@ -156,6 +154,11 @@ def _dispatch(args, parser) -> int:
             return run_cli(args)
         if args.command == "replay":
             if args.offline:
+                node_only = [flag for flag, v in (("--record", args.record), ("--rate", args.rate),
+                                                  ("--domain-id", args.domain_id)) if v is not None]
+                if node_only:
+                    raise UserError(f"{', '.join(node_only)} only apply to the replay into the ROS 2 node "
+                                    "(drop --offline)")
                 from loglio2_ros.replay import run_offline
                 return run_offline(args)
             from loglio2_ros.ros.replay import run_node_replay
@@ -170,7 +173,7 @@ def _dispatch(args, parser) -> int:
             import importlib
             mod = importlib.import_module(f"loglio2_ros.bench.{args.bench}")
             return mod.run_cli(args)
-    except tuple(expected) as e:
+    except expected as e:
         raise UserError(str(e)) from None
     parser.print_help()
     return 2

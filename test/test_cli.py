@@ -51,6 +51,12 @@ def test_missing_path(tmp_path, capsys):
     assert rc != 0 and str(tmp_path / "nope") in line
 
 
+def test_node_only_flags_with_offline_are_refused(tmp_path, capsys):
+    rc, _, err = run(["replay", tmp_path, "--offline", "--rate", "2", "--domain-id", "7", "--no-progress"], capsys)
+    line = error_line(err)
+    assert rc == 2 and "--rate, --domain-id only apply to the replay into the ROS 2 node" in line
+
+
 def test_directory_that_is_not_a_bag(tmp_path, capsys):
     d = tmp_path / "notabag"
     d.mkdir()
