@@ -115,3 +115,50 @@ def test_every_shipped_params_file_loads(name):
 
     cfg = Config.from_yaml(Path(__file__).parents[1] / "config" / name)
     assert cfg.preprocess.scan_line in (16, 32, 64)
+
+
+# the reference LOG-LIO2 config/m2dgr.yaml as anchors §1.2 lists it (ROS 1 layout: groups at the top level)
+M2DGR_REFERENCE = """
+common: {lid_topic: /velodyne_points, imu_topic: /handsfree/imu, time_sync_en: false, lidar_time_offset: 0.0}
+preprocess: {lidar_type: 2, scan_line: 32, scan_rate: 10, timestamp_unit: 2, Horizon_SCAN: 1800, blind: 2,
+             point_filter_num: 4}
+mapping: {down_sample_size: 0.4, max_iteration: 3, voxel_size: 1.6, max_layer: 3,
+          layer_point_size: [5, 5, 5, 5, 5], plannar_threshold: 0.01, max_points_size: 1000,
+          max_cov_points_size: 1000, fov_degree: 360, det_range: 100, extrinsic_est_en: false,
+          extrinsic_T: [0.27255, -0.00053, 0.17954], extrinsic_R: [1, 0, 0, 0, 1, 0, 0, 0, 1]}
+noise_model: {ranging_cov: 0.04, angle_cov: 0.1, acc_cov: 3.7686306102624571e-02,
+              gyr_cov: 2.3417543020438883e-03, b_acc_cov: 1.1416642385952368e-03,
+              b_gyr_cov: 1.4428407712885209e-05}
+publish: {pub_voxel_map: true, publish_max_voxel_layer: 1, path_en: true, scan_publish_en: true,
+          dense_publish_en: true, scan_bodyframe_pub_en: true}
+pcd_save: {pcd_save_en: false, interval: -1}
+log: {enable: true}
+normal: {project_name: log_lio, compute_table: false, ring_table_dir: /config/m2dgr, compute_normal: true,
+         check_normal: true}
+cov_scale: {roughness_cov_scale: 0.005, incident_cov_max: 0.005, incident_cov_scale: 0.5,
+            visual_ray_scale: 0.05, visual_tan_scale: 1.0, visual_a_scale: 0.5}
+cov_incremental: {lambda_cov_threshold: 0.001, normal_cov_threshold: 0.001, normal_cov_incre_min: 200,
+                  normal_cov_update_interval: 100}
+"""
+
+
+def test_reference_m2dgr_yaml_loads_and_names_what_it_does_not_use(tmp_path, caplog):
+    p = write(tmp_path, M2DGR_REFERENCE)
+    with caplog.at_level("WARNING", logger="loglio2_ros.core.config"):
+        c = Config.from_yaml(p)
+    assert c.preprocess.lidar_type == "velodyne"
+    assert c.cov_scale.roughness_cov_scale == 0.005 and c.cov_scale.incident_cov_scale == 0.5
+    assert c.noise_model.acc_cov == pytest.approx(3.7686306102624571e-02, rel=0, abs=0)
+    assert c.mapping.extrinsic_T == [0.27255, -0.00053, 0.17954]
+    unused = sorted(r.getMessage().split("'")[1] for r in caplog.records if "is not used" in r.getMessage())
+    assert unused == sorted(["preprocess.timestamp_unit", "mapping.max_cov_points_size", "mapping.fov_degree",
+                             "mapping.extrinsic_est_en", "publish.scan_bodyframe_pub_en", "pcd_save.pcd_save_en",
+                             "pcd_save.interval", "log.enable", "normal.project_name", "normal.compute_table",
+                             "normal.ring_table_dir", "cov_scale.visual_ray_scale", "cov_scale.visual_tan_scale",
+                             "cov_scale.visual_a_scale"])
+
+
+def test_a_typo_next_to_the_reference_keys_is_still_refused(tmp_path):
+    p = write(tmp_path, M2DGR_REFERENCE.replace("max_cov_points_size", "max_cov_point_size"))
+    with pytest.raises(ConfigError, match=r"unknown parameter 'mapping.max_cov_point_size'.*did you mean"):
+        Config.from_yaml(p)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,47 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 # integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
+
+log = logging.getLogger(__name__)
+
+# Keys of the reference YAMLs (LOG-LIO2 config/m2dgr.yaml, PV-LIO; anchors §1.2 and §4.1) that this
+# implementation has no use for: accepted with one warning each (why), so a reference file loads as it is.
+# A group name ending in "." covers the whole group.
+REFERENCE_KEYS_UNUSED = {
+    "preprocess.timestamp_unit": "the unit of the per-point time field is detected from its spread",
+    "preprocess.feature_extract_enable": "no feature extraction (Ring-FALS normals instead)",
+    "mapping.max_cov_points_size": "plane covariance updates stop at mapping.max_points_size (n_max)",
+    "mapping.fov_degree": "unused by the voxel-map reference too",
+    "mapping.extrinsic_est_en": "no online extrinsic estimation",
+    "publish.scan_bodyframe_pub_en": "no body-frame cloud topic",
+    "normal.project_name": "the Ring-FALS table is computed at start-up, not loaded",
+    "normal.compute_table": "the Ring-FALS table is computed at start-up, not loaded",
+    "normal.ring_table_dir": "the Ring-FALS table is computed at start-up, not loaded",
+    "normal.roughness_max": "legacy key of the reference",
+    "cov_scale.roughness_cov_max": "legacy key of the reference",
+    "cov_scale.trace_scale": "legacy key of the reference",
+    "cov_scale.local_tan_scale": "legacy key of the reference",
+    "cov_scale.local_rad_scale": "legacy key of the reference",
+    "cov_scale.visual_ray_scale": "visualisation scale of the reference's RViz markers",
+    "cov_scale.visual_tan_scale": "visualisation scale of the reference's RViz markers",
+    "cov_scale.visual_a_scale": "visualisation scale of the reference's RViz markers",
+    "pcd_save.": "no PCD map saving",
+    "log.": "timing goes into the run summary",
+}
+
+
+def reference_key_unused(key: str) -> Optional[str]:
+    """Why a reference key is not used here, or None when `key` is not one of REFERENCE_KEYS_UNUSED."""
+    if key in REFERENCE_KEYS_UNUSED:
+        return REFERENCE_KEYS_UNUSED[key]
+    group = key.split(".", 1)[0] + "."
+    return REFERENCE_KEYS_UNUSED.get(group) if "." in key else None
+
+
+def unknown_key_message(key: str, known, source: str) -> str:
+    """'unknown parameter ...' with the closest known key, for the offline tools' error and the node's log."""
+    close = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.6)
+    return f"unknown parameter '{key}' in {source}" + (f" (did you mean '{close[0]}'?)" if close else "")
 
 
 class ConfigError(ValueError):
@@ -266,16 +308,20 @@ class Config:
 
     @staticmethod
     def from_flat(values: Dict[str, Any], source: str = "parameters") -> "Config":
-        """Build and validate from dotted keys; unknown keys and wrong types raise ConfigError."""
+        """Build and validate from dotted keys; unknown keys and wrong types raise ConfigError.
+
+        Keys of the reference YAMLs that are not used here (REFERENCE_KEYS_UNUSED) are skipped with a warning."""
         specs = {s.name: s for s in param_specs()}
         cfg = Config()
         errors = []
         for key, raw in values.items():
             spec = specs.get(key)
             if spec is None:
-                close = difflib.get_close_matches(key, specs.keys(), n=1, cutoff=0.6)
-                hint = f" (did you mean '{close[0]}'?)" if close else ""
-                errors.append(f"unknown parameter '{key}' in {source}{hint}")
+                why = reference_key_unused(key)
+                if why is not None:
+                    log.warning("parameter '%s' in %s is not used by loglio2_ros: %s", key, source, why)
+                else:
+                    errors.append(unknown_key_message(key, specs.keys(), source))
                 continue
             try:
                 value = _coerce(spec, raw)
