@@ -81,7 +81,7 @@ def _warm_plane_callees() -> None:
     from loglio2_ros.core import voxel_map_kernels as K
     from loglio2_ros.core.voxel_map import VoxelMap
 
-    K._merge_sort_by(np.arange(4, dtype=np.int64), np.zeros(4), np.arange(4, dtype=np.int64), 4)
+    K._merge_sort_by(np.arange(4, dtype=np.int64), np.arange(4, dtype=np.int64), 4)
     vm = VoxelMap()
     node = K._alloc_node(vm._S, vm._meta, vm._nodes["free_nodes"], np.int64(0), 0.8, 0.8, 0.8)
     K._split(vm._S, vm._chunks, vm._meta, vm._nodes["free_nodes"], vm._free_chunks, vm._nodes["dirty"],

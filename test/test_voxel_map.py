@@ -499,13 +499,13 @@ def test_storage_grows_without_losing_state():
 
 
 @pytest.mark.parametrize("n", [1, 2, 31, 32, 33, 1000, 5821])
-def test_insertion_order_sort_is_stable_lexicographic(n):
-    """The map's insertion-order sort equals numpy's stable lexicographic sort by (root key, trace, index)."""
+def test_insertion_order_sort_is_stable(n):
+    """The map's insertion-order sort equals numpy's stable sort by root key (ties keep their order)."""
     from loglio2_ros.core.voxel_map_kernels import _merge_sort_by
     rng = np.random.default_rng(n)
-    k1 = np.repeat(rng.integers(0, 40, n // 3 + 1), 3)[:n].astype(np.int64)  # short runs, many ties
-    k2 = rng.integers(0, 4, n).astype(np.float64)
+    key = np.repeat(rng.integers(0, 40, n // 3 + 1), 3)[:n].astype(np.int64)  # short runs, many ties
+    key[rng.random(n) < 0.2] = 7  # and ties far apart
     order = rng.permutation(n).astype(np.int64)
-    expect = order[np.lexsort((np.arange(n), k2, k1))]
-    _merge_sort_by(k1.copy(), k2.copy(), order, n)
+    expect = order[np.argsort(key, kind="stable")]
+    _merge_sort_by(key.copy(), order, n)
     assert np.array_equal(order, expect)

@@ -72,7 +72,7 @@ class VoxelMap:
     def __init__(self, voxel_size=1.6, max_layer=3, layer_point_size=(5, 5, 5, 5, 5),
                  plannar_threshold=0.01, max_points_size=1000, n_min=200, n_ctn=100,
                  lambda_threshold=1e-3, normal_threshold=1e-3, det_range=100.0, mode="lufa",
-                 check_normal=True, sigma_num=3.0, inplane_k=3.0, sort_by_variance=False,
+                 check_normal=True, sigma_num=3.0, inplane_k=3.0,
                  update_size_threshold=5,
                  prune_step=None, initial_nodes=32768, initial_chunks=65536):
         if voxel_size <= 0:
@@ -102,7 +102,6 @@ class VoxelMap:
         self.det_range = float(det_range)
         self.mode = mode
         self.check_normal = bool(check_normal)
-        self.sort_by_variance = bool(sort_by_variance)
         self.prune_step = 0.05 * self.det_range if prune_step is None else float(prune_step)
         self._ip = np.zeros(K.N_IP, dtype=np.int64)
         self._ip[K.I_MAX_LAYER] = self.max_layer
@@ -227,8 +226,8 @@ class VoxelMap:
             nw = self._no_normals
         use_sensor = sensor_pos is not None
         sensor = (np.asarray(sensor_pos, dtype=np.float64).reshape(3) if use_sensor else self._no_sensor)
-        n_ok = K.prepare_batch(p, c, nw, use_normals, sensor, use_sensor, self.sort_by_variance,
-                               self.voxel_size, views, self._order_buf)
+        n_ok = K.prepare_batch(p, c, nw, use_normals, sensor, use_sensor, self.voxel_size, views,
+                               self._order_buf)
         order = self._order_buf[:n_ok]
         n_bad = N - n_ok
         if n_bad:

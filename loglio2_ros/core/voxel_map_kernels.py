@@ -278,14 +278,11 @@ def _orient_plane(n_view, p_evecs, p_cov, node):
 # update phase 0: validity, orientation hints, insertion order
 
 @njit(cache=True, nogil=True)
-def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, sort_variance, voxel_size,
-                  views, order):
+def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, voxel_size, views, order):
     """Finite points only; view vector = unit Ring-FALS normal where given, else unit ray to the
-    sensor, else 0. Insertion order: grouped by root voxel (memory locality), and within a voxel by
-    trace of the covariance, most certain first (reference var_contrast) when sort_variance.
+    sensor, else 0. Insertion order: grouped by root voxel (memory locality), in scan order within a voxel.
     Returns the number of points kept (their indices in order[:n])."""
     N = points.shape[0]
-    tr = np.empty(N)
     keys = np.empty(N, dtype=np.int64)
     n = 0
     for i in range(N):
@@ -329,42 +326,34 @@ def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, sort_v
         views[i, 1] = v1
         views[i, 2] = v2
         order[n] = i
-        tr[n] = covs[i, 0, 0] + covs[i, 1, 1] + covs[i, 2, 2]
         keys[n] = pack_key(root_index(points[i, 0], voxel_size), root_index(points[i, 1], voxel_size),
                            root_index(points[i, 2], voxel_size))
         n += 1
     if n > 1:
-        # stable merge sort of the kept points by (root key, covariance trace when sort_variance); written out
-        # here rather than two np.argsort calls, which cost ~2 s of numba compile time for 5700 points a scan
-        if not sort_variance:
-            for j in range(n):
-                tr[j] = 0.0
-        _merge_sort_by(keys, tr, order, n)
+        # stable merge sort of the kept points by root key; written out here rather than np.argsort
+        # (kind="mergesort"), which costs ~1 s more numba compile time
+        _merge_sort_by(keys, order, n)
     return n
 
 
 @njit(cache=True, nogil=True)
-def _merge_sort_by(k1, k2, order, n):
-    """Sort order[:n] in place, stably, by (k1, k2) where k1[j], k2[j] belong to order[j] on entry."""
+def _merge_sort_by(key, order, n):
+    """Sort order[:n] in place, stably, by key, where key[j] belongs to order[j] on entry."""
     a_i = order[:n].copy()
-    a_1 = k1[:n].copy()
-    a_2 = k2[:n].copy()
+    a_k = key[:n].copy()
     b_i = np.empty(n, dtype=np.int64)
-    b_1 = np.empty(n, dtype=np.int64)
-    b_2 = np.empty(n)
+    b_k = np.empty(n, dtype=np.int64)
     width = 32  # insertion sort of 32-runs first (the scan order leaves keys in short runs), then merges
     for lo in range(0, n, width):
         for j in range(lo + 1, min(lo + width, n)):
-            ti, t1, t2 = a_i[j], a_1[j], a_2[j]
+            ti, tk = a_i[j], a_k[j]
             m = j - 1
-            while m >= lo and (t1 < a_1[m] or (t1 == a_1[m] and t2 < a_2[m])):
+            while m >= lo and tk < a_k[m]:
                 a_i[m + 1] = a_i[m]
-                a_1[m + 1] = a_1[m]
-                a_2[m + 1] = a_2[m]
+                a_k[m + 1] = a_k[m]
                 m -= 1
             a_i[m + 1] = ti
-            a_1[m + 1] = t1
-            a_2[m + 1] = t2
+            a_k[m + 1] = tk
     while width < n:
         lo = 0
         while lo < n:
@@ -373,19 +362,17 @@ def _merge_sort_by(k1, k2, order, n):
             i, j = lo, mid
             for o in range(lo, hi):
                 # the right run's head only when strictly smaller: ties keep their order (stable)
-                if j < hi and (i >= mid or a_1[j] < a_1[i] or (a_1[j] == a_1[i] and a_2[j] < a_2[i])):
+                if j < hi and (i >= mid or a_k[j] < a_k[i]):
                     src = j
                     j += 1
                 else:
                     src = i
                     i += 1
                 b_i[o] = a_i[src]
-                b_1[o] = a_1[src]
-                b_2[o] = a_2[src]
+                b_k[o] = a_k[src]
             lo = hi
         a_i, b_i = b_i, a_i
-        a_1, b_1 = b_1, a_1
-        a_2, b_2 = b_2, a_2
+        a_k, b_k = b_k, a_k
         width *= 2
     for j in range(n):
         order[j] = a_i[j]
