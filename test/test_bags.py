@@ -168,3 +168,27 @@ def test_bag_error_messages_are_one_line(tmp_path):
     with pytest.raises(BagError) as e:
         open_bag(tmp_path / "junk.bag")
     assert "\n" not in str(e.value)
+
+
+def test_many_bad_clouds_are_all_counted_and_the_log_is_capped(tmp_path, caplog):
+    import dataclasses
+    n_bad = bags.SKIP_LOG_MAX + 15
+    path = tmp_path / "bad_clouds"
+    rng = np.random.default_rng(3)
+    with BagWriter(path, "mcap") as w:
+        for k in range(n_bad + 2):
+            t = T0 + 0.1 * k
+            w.write("/imu", int(round(t * 1e9)), imu_message(t, np.zeros(3), np.array([0, 0, 9.81])))
+            msg = pointcloud_message(cloud_array(rng.normal(size=(50, 3)), None, rng.integers(0, 32, 50),
+                                                 np.linspace(0, 0.1, 50)), t, "velodyne")
+            if k >= 2:  # fewer bytes than width * point_step claims
+                msg = dataclasses.replace(msg, data=msg.data[: len(msg.data) // 3])
+            w.write("/velodyne_points", int(round(t * 1e9)) + 1, msg)
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros.io.bags"), open_bag(path) as r:
+        recs = list(r.records("/velodyne_points", "/imu"))
+        skipped = r.skipped
+    assert sum(kind == "scan" for kind, _ in recs) == 2 and sum(kind == "imu" for kind, _ in recs) == n_bad + 2
+    assert skipped == n_bad
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "loglio2_ros.io.bags"]
+    assert len(lines) == bags.SKIP_LOG_MAX + 1
+    assert all("bad PointCloud2" in m for m in lines[:-1]) and "counted (bag_messages_skipped)" in lines[-1]

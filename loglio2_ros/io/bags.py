@@ -23,6 +23,7 @@ __all__ = ["BagError", "typestore", "open_bag", "BagReader", "BagWriter", "imu_m
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 IMU = "sensor_msgs/msg/Imu"
+SKIP_LOG_MAX = 10  # per reader: unreadable messages logged one by one, the rest only counted
 
 
 class BagError(RuntimeError):
@@ -375,6 +376,7 @@ class BagReader:
         self.path = Path(path)
         kind, target = _resolve(self.path)
         self.skipped = 0
+        self._skip_logged = 0
         self.recovered = False
         self._reader = None
         self._expected: dict = {}
@@ -536,10 +538,19 @@ class BagReader:
                 try:
                     raw = ts.ros1_to_cdr(raw, msgtype)  # on the ROS 2 store (drops Header.seq)
                 except Exception as err:  # noqa: BLE001
-                    self.skipped += 1
-                    log.warning("bag %s: cannot convert %s message at %d ns: %s", self.path.name, topic, t_ns, _one_line(err))
+                    self._skip("cannot convert %s message at %d ns: %s", topic, t_ns, _one_line(err))
                     continue
             yield topic, int(t_ns), bytes(raw), msgtype
+
+    def _skip(self, fmt: str, *args) -> None:
+        """Count one skipped message; log the first SKIP_LOG_MAX of them (a damaged bag would flood the log)."""
+        self.skipped += 1
+        if self._skip_logged < SKIP_LOG_MAX:
+            self._skip_logged += 1
+            log.warning("bag %s: " + fmt, self.path.name, *args)
+            if self._skip_logged == SKIP_LOG_MAX:
+                log.warning("bag %s: further skipped messages are counted (bag_messages_skipped), not logged",
+                            self.path.name)
 
     def _deserialize(self, raw: Any, msgtype: str, ros1: bool) -> Any:
         if not self.recovered:
@@ -576,12 +587,10 @@ class BagReader:
                         (float(st.sec) + float(st.nanosec) * 1e-9, np.array([av.x, av.y, av.z]), np.array([la.x, la.y, la.z])),
                     )
             except PointCloudError as err:
-                self.skipped += 1
-                log.warning("bag %s: bad PointCloud2 at %d ns skipped: %s", self.path.name, t_ns, err)
+                self._skip("bad PointCloud2 at %d ns skipped: %s", t_ns, err)
                 continue
             except Exception as err:  # noqa: BLE001 - corrupt payload
-                self.skipped += 1
-                log.warning("bag %s: unreadable %s message at %d ns skipped: %s", self.path.name, topic, t_ns, _one_line(err))
+                self._skip("unreadable %s message at %d ns skipped: %s", topic, t_ns, _one_line(err))
                 continue
             yield rec
 

@@ -18,6 +18,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from loglio2_ros.core.config import LIDAR_TYPE_CODES
 from loglio2_ros.core.measurements import Scan
 
 log = logging.getLogger(__name__)
@@ -54,7 +55,6 @@ _TIME_FIELDS = {
 _AUTO_TIME_FIELDS = ("time", "t", "timestamp", "offset_time", "time_offset", "time_stamp")
 _RING_FIELDS = ("ring", "line", "channel")
 _INTENSITY_FIELDS = ("intensity", "reflectivity", "i")
-_LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai"}
 
 # seconds-per-unit decades and the (geometric-mean) spread thresholds between them:
 # a 10 Hz sweep spans ~0.1 s = 1e2 ms = 1e5 us = 1e8 ns.
@@ -262,15 +262,15 @@ def pointcloud2_to_scan(
 
     stamp = header stamp + time_offset, moved to the earliest point when the driver's times are
     negative (end-stamped clouds). `lidar_type`: auto | velodyne | ouster | hesai | livox |
-    generic (or the reference codes 1 livox, 2 velodyne, 3 ouster, 4 hesai) selects which field
+    generic (or their codes `config.LIDAR_TYPE_CODES`: the reference's 1 livox, 2 velodyne, 3 ouster) selects which field
     is the time. `time_unit`: auto (detect from the spread) or s | ms | us | ns to force it.
     """
     view = structured_view(msg)
     names = view.dtype.names
     if isinstance(lidar_type, (int, np.integer)):
-        if int(lidar_type) not in _LIDAR_TYPE_CODES:
-            raise PointCloudError(f"unknown lidar_type code {lidar_type}; known {_LIDAR_TYPE_CODES}")
-        lidar_type = _LIDAR_TYPE_CODES[int(lidar_type)]
+        if int(lidar_type) not in LIDAR_TYPE_CODES:
+            raise PointCloudError(f"unknown lidar_type code {lidar_type}; known {LIDAR_TYPE_CODES}")
+        lidar_type = LIDAR_TYPE_CODES[int(lidar_type)]
     lidar_type = str(lidar_type).lower()
     if lidar_type == "auto":
         lidar_type = _guess_type(names)
