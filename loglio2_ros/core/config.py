@@ -140,7 +140,9 @@ class Preprocess:
 class Mapping:
     down_sample_size: float = field(default=0.4, metadata=_meta("voxel-grid leaf of the scan downsampling (m); 0 disables",
                                                                 _non_negative))
-    max_iteration: int = field(default=3, metadata=_meta("iEKF iterations", _range(1, 20)))
+    max_iteration: int = field(default=3, metadata=_meta(
+        "iEKF iterations as in the reference, whose loop i = -1..max_iteration-1 makes up to max_iteration + 1 "
+        "updates (fewer when converged)", _range(1, 20)))
     voxel_size: float = field(default=1.6, metadata=_meta("root voxel edge (m)", _positive))
     max_layer: int = field(default=3, metadata=_meta("octree layers below the root (leaf = voxel_size / 2^max_layer)",
                                                      _range(0, 6)))
