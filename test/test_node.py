@@ -347,7 +347,12 @@ def test_odometry_message_frames_covariance_and_twist():
     assert msg.header.frame_id == "camera_init" and msg.child_frame_id == "body"
     assert msg.header.stamp.sec == 5 and msg.header.stamp.nanosec == 250_000_000
     C = np.array(msg.pose.covariance).reshape(6, 6)
-    assert np.allclose(C, cov)  # ROS order passes through: x y z rx ry rz
+    # ROS order x y z rx ry rz, rotations about the odom frame's axes: yawed by +90 deg, the body's x axis is
+    # the world's y axis, so body variances (4, 5, 6) about (x, y, z) are (5, 4, 6) about the world axes, and
+    # the p_x / theta_x(body) covariance 0.5 becomes p_x / theta_y(world); the position block is unchanged
+    expected = np.diag([1.0, 2.0, 3.0, 5.0, 4.0, 6.0])
+    expected[0, 4] = expected[4, 0] = 0.5
+    assert np.allclose(C, expected, atol=1e-12)
     tw = msg.twist.twist
     # world velocity +x seen from a body yawed by +90 deg is -y in the body frame
     assert np.allclose([tw.linear.x, tw.linear.y, tw.linear.z], [0.0, -1.0, 0.0], atol=1e-12)
@@ -356,6 +361,32 @@ def test_odometry_message_frames_covariance_and_twist():
     assert np.allclose(so3.matrix_from_quat(np.array([q.x, q.y, q.z, q.w])), res.R)
     t, xyz, quat = conv.odometry_to_tum_row(msg)
     assert t == pytest.approx(5.25) and np.allclose(xyz, res.p)
+
+
+def test_odometry_covariance_is_the_world_frame_perturbation_monte_carlo():
+    """Independent form: sample [dp, dtheta] from the filter's P (dtheta body frame, R' = R Exp(dtheta)),
+    express each sample as the odom-frame rotation error Log(R' R^T) (scipy, not the package's so3),
+    and compare the sample covariance with what /Odometry publishes, within Monte-Carlo error."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 6)) * np.array([0.05, 0.08, 0.03, 0.10, 0.05, 0.15])[:, None]
+    P = A @ A.T + np.diag([1e-4, 2e-4, 1e-4, 3e-4, 1e-4, 2e-4])  # correlated position/rotation blocks
+    res = _Res(0.0, v=[0.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=P)
+    rot = Rotation.from_rotvec([0.7, -1.1, 1.9])
+    res.R, res.quat = rot.as_matrix(), rot.as_quat()
+    C = np.array(conv.odometry_msg(res).pose.covariance).reshape(6, 6)
+
+    n = 40_000
+    d = rng.multivariate_normal(np.zeros(6), P, size=n)
+    perturbed = rot * Rotation.from_rotvec(d[:, 3:])  # R Exp(dtheta), matrix product R @ Exp(dtheta)
+    phi = (perturbed * rot.inv()).as_rotvec()  # Log(R' R^T): the error about the world axes
+    S = np.cov(np.hstack([d[:, :3], phi]).T)
+    var = np.diag(S)
+    tol = 5.0 * np.sqrt((np.outer(var, var) + S ** 2) / n)  # 5 sigma of each sample-covariance entry
+    assert np.all(np.abs(C - S) < tol), np.abs(C - S) / tol
+    assert np.allclose(C[:3, :3], P[:3, :3])  # position block as the filter has it
+    assert np.any(np.abs(P - S) > 10 * tol)  # the unrotated copy would fail this check
 
 
 def test_stamps_and_cdr_header():

@@ -63,10 +63,26 @@ def _fill_pose(pose, res) -> None:
     pose.orientation.z, pose.orientation.w = float(q[2]), float(q[3])
 
 
+def pose_covariance_world(cov6, R) -> np.ndarray:
+    """The filter's pose covariance over [p, theta] -> nav_msgs' pose covariance in the odom frame.
+
+    The filter perturbs the rotation on the right, R Exp(dtheta) (dtheta in the body frame; core/ieskf.py),
+    and the position additively in the world. R Exp(dtheta) = Exp(R dtheta) R, so the rotation error about
+    the fixed odom axes is R dtheta and, with T = diag(I, R): C = T P T^T, i.e. the position block unchanged,
+    the rotation block R P_tt R^T, the cross blocks P_pt R^T and R P_tp. Returned (6, 6), symmetrised."""
+    cov = np.asarray(cov6, dtype=float).reshape(6, 6)
+    R = np.asarray(R, dtype=float).reshape(3, 3)
+    T = np.eye(6)
+    T[3:6, 3:6] = R
+    C = T @ (0.5 * (cov + cov.T)) @ T.T
+    return np.ascontiguousarray(0.5 * (C + C.T))
+
+
 def odometry_msg(res, frame_id: str = "camera_init", child_frame_id: str = "body"):
     """nav_msgs/Odometry of the IMU (body) pose at the scan end.
 
-    Pose covariance in ROS order [x y z rx ry rz] (the reference fills [rot, pos]; anchors §7.6).
+    Pose covariance in ROS order [x y z rx ry rz] (the reference fills [rot, pos]; anchors §7.6), expressed
+    in `frame_id` as nav_msgs specifies: see `pose_covariance_world`.
     The twist is expressed in the child frame, as nav_msgs specifies: linear = R^T v, angular = omega.
     """
     from nav_msgs.msg import Odometry
@@ -76,9 +92,8 @@ def odometry_msg(res, frame_id: str = "camera_init", child_frame_id: str = "body
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
     _fill_pose(msg.pose.pose, res)
-    cov = np.asarray(res.cov6, dtype=float).reshape(6, 6)
-    msg.pose.covariance = np.ascontiguousarray(0.5 * (cov + cov.T)).reshape(36)
     R = np.asarray(res.R, dtype=float).reshape(3, 3)
+    msg.pose.covariance = pose_covariance_world(res.cov6, R).reshape(36)
     v_body = R.T @ np.asarray(res.v, dtype=float)
     w = np.asarray(res.omega, dtype=float).reshape(3)
     lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
