@@ -1,6 +1,7 @@
 """The ROS 2 node and the replay into it, in-process (no launch files): accuracy on a simulated recording,
 node == offline, parameters reaching the pipeline, bad input never killing the node, paced replay with
 /clock and counted drops; plus the marker and message conversions against closed forms."""
+import argparse
 import collections
 import math
 import threading
@@ -416,6 +417,18 @@ def test_node_stops_promptly_while_idle(ros_context):
     th.start()
     th.join(2.0)
     assert not th.is_alive() and not node._worker.is_alive()
+
+
+def test_replay_rate_must_be_positive(tmp_path, capsys):
+    from loglio2_ros.cli import main
+    from loglio2_ros.ros.replay import ReplayError, run_node_replay
+
+    for bad in (0.0, -2.0, float("nan"), float("inf")):
+        with pytest.raises(ReplayError, match=r"^--rate must be a finite number > 0"):
+            run_node_replay(argparse.Namespace(bag=str(tmp_path), rate=bad))  # tmp_path exists
+    assert main(["replay", str(tmp_path), "--rate", "0"]) == 2  # the CLI: one line, no traceback
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("loglio2 replay: error: --rate must be") and "\n" not in err and "Traceback" not in err
 
 
 def test_rviz_config_shows_the_node_outputs():

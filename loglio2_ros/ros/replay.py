@@ -36,7 +36,7 @@ IMU_AHEAD_MAX = 200  # IMU samples published but not yet received before the dri
 
 
 class ReplayError(RuntimeError):
-    """The replay could not run (discovery failed, the node did not come up)."""
+    """The replay could not run (a bad --rate, discovery failed, the node did not come up); one-line message."""
 
 
 class NodeReplay:
@@ -336,12 +336,13 @@ def run_node_replay(args) -> int:
     from loglio2_ros.io.trajectory import write_tum
     from loglio2_ros.replay import config_from_args, finish_run
 
+    rate = getattr(args, "rate", None)
+    if rate is not None and not (math.isfinite(rate) and rate > 0):  # before any work: a one-line CLI error
+        raise ReplayError(f"--rate must be a finite number > 0 (x real time), got {rate:g}; "
+                          "leave it out to replay as fast as the node keeps up, without drops")
     cfg = config_from_args(args)
     if not Path(args.bag).exists():
         raise BagError(f"no such bag: {args.bag}")
-    rate = getattr(args, "rate", None)
-    if rate is not None and not rate > 0:
-        raise ValueError("--rate must be > 0")
     record = getattr(args, "record", None)
     if record and Path(record).exists():
         raise BagError(f"output bag already exists: {record}")
