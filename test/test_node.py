@@ -5,6 +5,7 @@ import argparse
 import collections
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -412,11 +413,83 @@ def test_node_stops_promptly_while_idle(ros_context):
 
     ctx, _ = ros_context
     node = OdomNode(context=ctx)
-    assert node._worker.is_alive() and not node._worker.daemon
+    assert node._worker.is_alive() and node._worker.daemon  # never keeps the process alive
     th = threading.Thread(target=node.destroy_node)
     th.start()
     th.join(2.0)
     assert not th.is_alive() and not node._worker.is_alive()
+
+
+def _queue_scan(node):
+    """Hand the worker one (placeholder) scan, as _on_cloud does after conversion."""
+    with node._lock:
+        node._scans.append(object())
+        node._lock.notify_all()
+
+
+def test_node_stop_is_bounded_while_the_pipeline_is_busy(ros_context, monkeypatch):
+    """A scan far longer than the join (a cold numba cache: 20-40 s): stop() waits once, destroy_node()
+    does not wait again, and what the worker computes afterwards is discarded, not published."""
+    import inspect
+
+    from loglio2_ros.ros.odom_node import OdomNode
+
+    ctx, _ = ros_context
+    node = OdomNode(context=ctx)
+    join_s = inspect.signature(node.stop).parameters["timeout"].default
+    entered, release = threading.Event(), threading.Event()
+
+    def slow_add_scan(scan):
+        entered.set()
+        release.wait(30.0)
+        return [_Res(0.3, v=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=np.eye(6))]
+
+    monkeypatch.setattr(node.pipeline, "add_scan", slow_add_scan)
+    try:
+        _queue_scan(node)
+        assert entered.wait(10.0)
+        t0 = time.monotonic()
+        assert node.stop() is False  # still busy after the bounded join
+        t_stop = time.monotonic() - t0
+        node.destroy_node()
+        t_all = time.monotonic() - t0
+        assert join_s - 0.05 < t_stop < join_s + 0.5
+        assert t_all - t_stop < 0.3  # the second stop() (inside destroy_node) returned at once
+        assert t_all < 2.5
+        assert node._worker.is_alive()
+    finally:
+        release.set()
+    node._worker.join(5.0)
+    assert not node._worker.is_alive()  # it left after its scan instead of publishing on a destroyed node
+    assert node.counters["results_published"] == 0 and node.counters["publish_errors"] == 0
+    assert node.counters["results_discarded_stopped"] == 1
+
+
+def test_node_stop_drains_the_scan_in_progress(ros_context, monkeypatch):
+    """A normal stop: the scan being processed is finished and published before the worker leaves."""
+    from loglio2_ros.ros.odom_node import OdomNode
+
+    ctx, _ = ros_context
+    node = OdomNode(context=ctx)
+    entered = threading.Event()
+
+    def add_scan(scan):
+        entered.set()
+        time.sleep(0.3)
+        return [_Res(0.3, v=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=np.eye(6))]
+
+    monkeypatch.setattr(node.pipeline, "add_scan", add_scan)
+    try:
+        _queue_scan(node)
+        assert entered.wait(10.0)
+        t0 = time.monotonic()
+        assert node.stop() is True
+        assert time.monotonic() - t0 < 1.0
+        assert not node._worker.is_alive()
+        assert node.counters["results_published"] == 1 and node.counters["scans_consumed"] == 1
+        assert node.counters["results_discarded_stopped"] == 0
+    finally:
+        node.destroy_node()
 
 
 def test_replay_rate_must_be_positive(tmp_path, capsys):

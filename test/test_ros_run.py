@@ -1,5 +1,5 @@
 """`ros2 run loglio2_ros odom_node` resolves from a colcon-style install and from a plain pip install,
-starts with `--params-file`, and exits 0 within 2 s on SIGINT / SIGTERM.
+starts with `--params-file`, and exits 0 within 2 s on SIGINT / SIGTERM (also while a scan is processed).
 
 ros2cli is not on PyPI, so its lookup is applied here as it is implemented (ros2run, Jazzy):
 prefix = ament_index_python.get_package_prefix(PKG) (first AMENT_PREFIX_PATH entry holding the marker),
@@ -186,4 +186,66 @@ def test_pip_executable_starts_and_stops(pip_prefix, monkeypatch, tmp_path):
     rc, dt, text = _start_and_stop(prefix, exe, signal.SIGINT, tmp_path)
     assert rc == 0, f"exit code {rc} after {dt:.2f} s:\n{text}"
     assert dt < 2.0
+    assert "Traceback" not in text, text
+
+
+# the node's main() with a scan that takes far longer than the stop bound (a cold numba cache: 20-40 s)
+_BUSY_NODE = r"""
+import sys, time
+import loglio2_ros.core.odometry as odometry
+import loglio2_ros.ros.odom_node as odom_node
+
+def slow_add_scan(self, scan):
+    print("pipeline busy", flush=True)
+    time.sleep(30.0)
+    return []
+
+odometry.Pipeline.add_scan = slow_add_scan
+_init = odom_node.OdomNode.__init__
+
+def init(self, *args, **kwargs):
+    _init(self, *args, **kwargs)
+    with self._lock:  # one (placeholder) scan for the worker, as a cloud callback would queue it
+        self._scans.append(object())
+        self._lock.notify_all()
+
+odom_node.OdomNode.__init__ = init
+sys.exit(odom_node.main([]))
+"""
+
+
+def test_executable_exits_promptly_while_the_worker_is_busy():
+    env = dict(os.environ, ROS_DOMAIN_ID=str(next_domain_id()), LOGLIO2_NO_BACKGROUND_JIT="1")
+    proc = subprocess.Popen([sys.executable, "-c", _BUSY_NODE], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines, busy = [], threading.Event()
+
+    def reader():
+        for line in proc.stdout:
+            lines.append(line)
+            if "pipeline busy" in line:
+                busy.set()
+
+    th = threading.Thread(target=reader)
+    th.start()
+    try:
+        assert busy.wait(90), "the worker never started the scan:\n" + "".join(lines)
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        try:
+            rc = proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            rc = None
+        dt = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        th.join(5)
+    text = "".join(lines)
+    print(f"SIGINT to exit with the worker busy: {dt:.2f} s")
+    assert rc == 0, f"exit code {rc} after {dt:.2f} s:\n{text}"
+    assert dt < 2.0, f"{dt:.2f} s from SIGINT to exit:\n{text}"  # README: the node stops within 2 s
+    assert text.count("worker still busy") == 1, text  # one bounded wait, not one per stop() call
     assert "Traceback" not in text, text

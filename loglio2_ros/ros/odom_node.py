@@ -3,8 +3,15 @@
 Callbacks only convert and buffer (PointCloud2 -> Scan, Imu -> (t, gyro, acc)); a worker thread owns the
 `Pipeline` and publishes /Odometry, /path, /cloud_registered and /planes (numba kernels are nogil, so the
 executor keeps receiving while a scan is processed). The scan queue is bounded (`publish.scan_queue_size`):
-the oldest scan is dropped and counted. Nothing a sensor sends can kill the node: every failure is caught,
-counted in `node.counters`, logged (throttled), and the node keeps publishing.
+the oldest scan is dropped and counted.
+
+Nothing a sensor sends can kill the node: every failure is caught, counted in `node.counters`, logged
+(throttled), and the node keeps publishing.
+
+Stopping: `stop()` asks the worker to finish the scan in progress (its results are still published) and joins
+it once, bounded; a second call does not wait again. The worker is a daemon thread, so a process can exit
+while it is still inside a long pipeline call (a cold numba cache makes the first scan take 20-40 s);
+whatever it computes after `destroy_node()` is discarded (counted), never published on a destroyed node.
 
 Parameters are the dotted names of `loglio2_ros.core.config` (defaults from code, `--params-file`, `-p`),
 declared with their descriptions; they are read once at start (changing them needs a restart).
@@ -40,6 +47,9 @@ IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=400, reliability=Rel
 OUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 IMU_BUFFER_MAX = 100_000  # samples waiting for the worker (~8 min at 200 Hz); beyond that the oldest go
 ERROR_LOG_PERIOD_S = 5.0
+STOP_TIMEOUT_S = 1.5  # how long stop() waits for the scan in progress (main() uses MAIN_STOP_TIMEOUT_S)
+MAIN_STOP_TIMEOUT_S = 1.0  # SIGINT/SIGTERM: join the worker this long; the whole exit stays within 2 s
+PUBLISH_WAIT_S = 0.5  # destroy_node() waits this long for a publication in progress
 
 
 # ---------------------------------------------------------------------------------------------- parameters
@@ -127,7 +137,8 @@ class OdomNode(Node):
 
     `keep_results=True` keeps every ScanResult (points stripped) in `self.results` for a run summary.
     Counters (`self.counters`): clouds_received, cloud_errors, scans_dropped_queue, imu_received, imu_errors,
-    imu_dropped_buffer, processing_errors, publish_errors, scans_consumed, results_published.
+    imu_dropped_buffer, processing_errors, publish_errors, scans_consumed, results_published, planes_published,
+    results_discarded_stopped (computed after destroy_node, not published).
     """
 
     def __init__(self, *, context=None, cli_args: Optional[Sequence[str]] = None,
@@ -153,6 +164,9 @@ class OdomNode(Node):
         self._flush_requested = False
         self._flush_done = threading.Event()
         self._stop = False
+        self._stop_waited = False  # stop() joins once; later calls do not wait again
+        self._pub_lock = threading.Lock()  # held while publishing; destroy_node takes it to end publishing
+        self._destroyed = False
         self._resets_seen = 0
         self._last_planes_t = -np.inf
         self._consecutive_errors = 0
@@ -184,7 +198,8 @@ class OdomNode(Node):
 
         self.sub_cloud = self.create_subscription(PointCloud2, cfg.common.lid_topic, self._on_cloud, CLOUD_QOS)
         self.sub_imu = self.create_subscription(Imu, cfg.common.imu_topic, self._on_imu, IMU_QOS)
-        self._worker = threading.Thread(target=self._run, name="loglio2_worker", daemon=False)
+        # daemon: the process may exit while the worker is inside a long pipeline call (see stop())
+        self._worker = threading.Thread(target=self._run, name="loglio2_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
             f"{node_name} ready: mode {cfg.odometry.mode}, LiDAR {cfg.common.lid_topic}, IMU {cfg.common.imu_topic}, "
@@ -293,6 +308,15 @@ class OdomNode(Node):
 
     # ------------------------------------------------------------------ publishing
     def _publish_all(self, results: list) -> None:
+        """Publish under `_pub_lock`; nothing once destroy_node() has begun (results counted as discarded)."""
+        with self._pub_lock:
+            if self._destroyed:
+                if results:
+                    self._count("results_discarded_stopped", len(results))
+                return
+            self._publish_all_locked(results)
+
+    def _publish_all_locked(self, results: list) -> None:
         resets = int(self.pipeline.counters.get("resets", 0))
         if resets != self._resets_seen:  # filter and map were cleared: clear the path and the markers too
             self._resets_seen = resets
@@ -375,20 +399,35 @@ class OdomNode(Node):
     def summary_counters(self) -> Dict[str, int]:
         return {f"node_{k}": int(v) for k, v in sorted(self.counters.items())}
 
-    def stop(self, timeout: float = 1.5) -> bool:
-        """Stop and join the worker (it finishes the scan in progress). True when it has stopped."""
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> bool:
+        """Stop the worker: it finishes the scan in progress (and publishes it) and leaves. The first call
+        joins it for at most `timeout` s; later calls do not wait again. True when the worker has ended.
+
+        A worker still busy after the join (a long pipeline call) is left behind: it is a daemon thread, so
+        it does not keep the process alive, and what it computes after destroy_node() is not published."""
         with self._lock:
             self._stop = True
             self._lock.notify_all()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            first = not self._stop_waited
+            self._stop_waited = True
+        if first and self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout)
         if self._worker.is_alive():
-            self.get_logger().warning(f"worker still busy after {timeout:.1f} s; it stops after the current scan")
+            if first:
+                self.get_logger().warning(f"worker still busy after {timeout:.1f} s (a long pipeline call); "
+                                          "not waiting for it: what it computes after destroy_node is discarded")
             return False
         return True
 
     def destroy_node(self) -> None:
         self.stop()
+        # no publication in progress or starting from here on (a worker still busy finds _destroyed set)
+        locked = self._pub_lock.acquire(timeout=PUBLISH_WAIT_S)
+        try:
+            self._destroyed = True
+        finally:
+            if locked:
+                self._pub_lock.release()
         super().destroy_node()
 
 
@@ -441,7 +480,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         logging.getLogger(NODE_NAME).info("shutting down")  # the context may be gone: no rosout
         pkg_log.removeHandler(handler)
         pkg_log.propagate = True
-        node.stop()
+        node.stop(MAIN_STOP_TIMEOUT_S)  # once, bounded; destroy_node() does not wait again
         executor.shutdown(timeout_sec=0.5)
         node.destroy_node()
         rclpy.try_shutdown()
