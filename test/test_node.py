@@ -492,6 +492,29 @@ def test_node_stop_drains_the_scan_in_progress(ros_context, monkeypatch):
         node.destroy_node()
 
 
+def test_plane_marker_counters_are_node_counters(ros_context, monkeypatch):
+    """PlaneMarkers' counters (planes_skipped_invalid: a drop) are reported with the node's counters."""
+    from loglio2_ros.ros.odom_node import OdomNode
+
+    ctx, _ = ros_context
+    node = OdomNode(context=ctx)
+    try:
+        assert node.summary_counters()["node_planes_skipped_invalid"] == 0  # present before any drop
+        exp = _plane_export(np.random.default_rng(5), [3, 7, 9, 12])
+        exp["center"][1, 0] = np.nan
+        exp["basis"][2, 0, 0] = np.inf
+        monkeypatch.setattr(node.pipeline.voxel_map, "export_planes", lambda changed_only=True: exp)
+        monkeypatch.setattr(node.pub_planes, "get_subscription_count", lambda: 1)
+        node._publish_planes(10.0)
+        assert node.counters["planes_published"] == 1
+        assert node.counters["planes_skipped_invalid"] == 2 == node.plane_markers.counters["planes_skipped_invalid"]
+        assert node.counters["markers_added"] == 2
+        s = node.summary_counters()
+        assert s["node_planes_skipped_invalid"] == 2 and s["node_markers_added"] == 2
+    finally:
+        node.destroy_node()
+
+
 def test_replay_rate_must_be_positive(tmp_path, capsys):
     from loglio2_ros.cli import main
     from loglio2_ros.ros.replay import ReplayError, run_node_replay

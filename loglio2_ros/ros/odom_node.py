@@ -50,6 +50,7 @@ ERROR_LOG_PERIOD_S = 5.0
 STOP_TIMEOUT_S = 1.5  # how long stop() waits for the scan in progress (main() uses MAIN_STOP_TIMEOUT_S)
 MAIN_STOP_TIMEOUT_S = 1.0  # SIGINT/SIGTERM: join the worker this long; the whole exit stays within 2 s
 PUBLISH_WAIT_S = 0.5  # destroy_node() waits this long for a publication in progress
+MARKER_COUNTERS = ("markers_added", "markers_deleted", "planes_skipped_invalid")  # PlaneMarkers.counters
 
 
 # ---------------------------------------------------------------------------------------------- parameters
@@ -138,7 +139,8 @@ class OdomNode(Node):
     `keep_results=True` keeps every ScanResult (points stripped) in `self.results` for a run summary.
     Counters (`self.counters`): clouds_received, cloud_errors, scans_dropped_queue, imu_received, imu_errors,
     imu_dropped_buffer, processing_errors, publish_errors, scans_consumed, results_published, planes_published,
-    results_discarded_stopped (computed after destroy_node, not published).
+    results_discarded_stopped (computed after destroy_node, not published), and the plane-marker counters
+    markers_added, markers_deleted, planes_skipped_invalid (always present).
     """
 
     def __init__(self, *, context=None, cli_args: Optional[Sequence[str]] = None,
@@ -185,6 +187,7 @@ class OdomNode(Node):
         from loglio2_ros.ros.markers import PlaneMarkers
 
         self.plane_markers = PlaneMarkers(max_layer=pub.publish_max_voxel_layer, frame_id=self.odom_frame)
+        self._sync_marker_counters()
         self.path_msg = Path()
         self.path_msg.header.frame_id = self.odom_frame
         self.tf_broadcaster = None
@@ -362,6 +365,7 @@ class OdomNode(Node):
         self._last_planes_t = t
         planes = self.pipeline.voxel_map.export_planes(changed_only=True)
         msg = self.plane_markers.build(planes, t)
+        self._sync_marker_counters()
         if msg is not None:
             self.pub_planes.publish(msg)
             self._count("planes_published")
@@ -395,6 +399,12 @@ class OdomNode(Node):
     def queued(self) -> int:
         with self._lock:
             return len(self._scans)
+
+    def _sync_marker_counters(self) -> None:
+        """The plane-marker counters (PlaneMarkers.counters) into the node's counters, under the same names."""
+        with self._lock:
+            for k in MARKER_COUNTERS:
+                self.counters[k] = int(self.plane_markers.counters.get(k, 0))
 
     def summary_counters(self) -> Dict[str, int]:
         return {f"node_{k}": int(v) for k, v in sorted(self.counters.items())}
