@@ -147,6 +147,38 @@ def test_params_yaml_and_overrides_reach_pipeline(ros_context, tmp_path):
         OdomNode(context=ctx, cli_args=["--ros-args", "-p", "mapping.max_layer:=abc"])
 
 
+def test_reference_and_unknown_parameters_are_logged_and_the_node_starts(ros_context, tmp_path, monkeypatch):
+    from loglio2_ros.ros import odom_node
+
+    ctx, _ = ros_context
+    warnings = []
+
+    class _Log:
+        def __init__(self, real):
+            self.real = real
+
+        def warning(self, msg, *a, **k):
+            warnings.append(msg)
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    real_get_logger = odom_node.OdomNode.get_logger
+    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real_get_logger(self)))
+    p = tmp_path / "ref.yaml"
+    p.write_text("/**:\n  ros__parameters:\n    mapping:\n      max_cov_points_size: 1000\n      voxel_sise: 2.0\n"
+                 "    pcd_save:\n      pcd_save_en: false\n")
+    node = odom_node.OdomNode(context=ctx, cli_args=["--ros-args", "--params-file", str(p)])
+    try:
+        assert node.config.mapping.voxel_size == Config().mapping.voxel_size  # the typo did not reach it
+    finally:
+        node.destroy_node()
+    unused = [w for w in warnings if "is not used by loglio2_ros" in w]
+    assert sorted(w.split("'")[1] for w in unused) == ["mapping.max_cov_points_size", "pcd_save.pcd_save_en"]
+    typo = [w for w in warnings if "unknown parameter 'mapping.voxel_sise'" in w]
+    assert len(typo) == 1 and "did you mean 'mapping.voxel_size'" in typo[0] and typo[0].endswith("ignored")
+
+
 def _cloud_variants(raw_cloud):
     """(empty cloud, cloud without the time field, undecodable cloud) as CDR, from one good cloud."""
     from rclpy.serialization import deserialize_message, serialize_message

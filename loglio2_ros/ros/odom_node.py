@@ -36,7 +36,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
-from loglio2_ros.core.config import Config, ConfigError, param_specs
+from loglio2_ros.core.config import Config, ConfigError, param_specs, reference_key_unused, unknown_key_message
 from loglio2_ros.ros import messages as conv
 
 NODE_NAME = "loglio2_odom"
@@ -84,11 +84,10 @@ def declare_config(node: Node) -> Config:
     overrides = getattr(node, "_parameter_overrides", {}) or {}  # rclpy keeps them privately; a typo check
     for name in overrides:
         if name not in known and not name.startswith("qos_overrides."):
-            import difflib
-
-            close = difflib.get_close_matches(name, sorted(known), n=1, cutoff=0.6)
-            node.get_logger().warning(f"unknown parameter '{name}' ignored"
-                                      + (f" (did you mean '{close[0]}'?)" if close else ""))
+            why = reference_key_unused(name)
+            node.get_logger().warning(  # the offline tools refuse an unknown key; a node keeps running
+                f"parameter '{name}' is not used by loglio2_ros: {why}" if why is not None
+                else unknown_key_message(name, known, "the node's parameters") + ": ignored")
     return Config.from_flat(values, source="ROS parameters")
 
 
