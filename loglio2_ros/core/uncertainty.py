@@ -238,31 +238,28 @@ def _sym_sandwich(A, S, o):
 
 
 @njit(cache=True, nogil=True)
-def _world_cov_nb(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI, P_pos_LI, bug):
+def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext, bug_R_LI, bug_t_LI, bug_R, bug_p, bug):
     # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
     # computed as R_wl (Sigma_L + [p_L]x P_RLI [p_L]x^T) R_wl^T + R P_tLI R^T + [R p_b]x (R P_R R^T) [R p_b]x^T + P_p
-    # (symmetric: the upper triangle, mirrored)
+    # with the pose products R_wl = R R_LI, Rt = R t_LI, M = R P_R R^T, base = R P_tLI R^T + P_p given
+    # (symmetric: the upper triangle, mirrored; no matrix products in here: they cost seconds of compile time)
     n = points_l.shape[0]
     out = np.empty((n, 3, 3))
-    R_wl = R @ R_LI
-    M = R @ P_rot @ R.T
-    base = R @ P_pos_LI @ R.T + P_pos
-    Rt = R @ t_LI
-    has_ext = np.any(P_rot_LI != 0.0)
     K = np.empty((3, 3))
     S = np.empty((3, 3))
     pl = np.empty(3)
+    pb = np.empty(3)
     o = np.empty(6)
     m00, m01, m02, m11, m12, m22 = M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2]
     for i in range(n):
         for a in range(3):
             pl[a] = points_l[i, a]
-        if bug:  # reference: prepareMapping passes the world point as p_L
-            pb0 = R_LI @ points_l[i] + t_LI
-            pw0 = R @ pb0 + p
+        if bug:  # reference: prepareMapping passes the world point R (R_LI p_L + t_LI) + p as p_L
             for a in range(3):
-                pl[a] = pw0[a]
+                pb[a] = bug_R_LI[a, 0] * pl[0] + bug_R_LI[a, 1] * pl[1] + bug_R_LI[a, 2] * pl[2] + bug_t_LI[a]
+            for a in range(3):
+                pl[a] = bug_R[a, 0] * pb[0] + bug_R[a, 1] * pb[1] + bug_R[a, 2] * pb[2] + bug_p[a]
         # w = R p_b = R_wl p_L + R t_LI
         w0 = R_wl[0, 0] * pl[0] + R_wl[0, 1] * pl[1] + R_wl[0, 2] * pl[2] + Rt[0]
         w1 = R_wl[1, 0] * pl[0] + R_wl[1, 1] * pl[1] + R_wl[1, 2] * pl[2] + Rt[1]
@@ -326,7 +323,9 @@ def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=
         raise ValueError(f"points_l (N, 3) and covs_l (N, 3, 3) expected, got {pts.shape}, {covs.shape}")
     z = np.zeros((3, 3))
     f = lambda a, shape: np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(shape))  # noqa: E731
-    return _world_cov_nb(pts, covs, f(R, (3, 3)), f(p, (3,)), f(R_LI, (3, 3)), f(t_LI, (3,)),
-                         f(P_rot, (3, 3)), f(P_pos, (3, 3)),
-                         z if P_rot_LI is None else f(P_rot_LI, (3, 3)),
-                         z if P_pos_LI is None else f(P_pos_LI, (3, 3)), bool(reference_world_point_bug))
+    R, p, R_LI, t_LI = f(R, (3, 3)), f(p, (3,)), f(R_LI, (3, 3)), f(t_LI, (3,))
+    P_rot_LI = z if P_rot_LI is None else f(P_rot_LI, (3, 3))
+    P_pos_LI = z if P_pos_LI is None else f(P_pos_LI, (3, 3))
+    base = R @ P_pos_LI @ R.T + f(P_pos, (3, 3))
+    return _world_cov_nb(pts, covs, np.ascontiguousarray(R @ R_LI), R @ t_LI, R @ f(P_rot, (3, 3)) @ R.T, base,
+                         P_rot_LI, bool(np.any(P_rot_LI != 0.0)), R_LI, t_LI, R, p, bool(reference_world_point_bug))
