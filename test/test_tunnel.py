@@ -134,6 +134,47 @@ def test_weak_position_axes_of_a_corridor():
     assert ieskf.weak_position_axes(np.eye(6), 1e-2).shape == (0, 3)
 
 
+def test_weak_axis_hysteresis_holds_a_marginal_axis():
+    """A direction along an axis found weak before stays weak up to WEAK_HOLD_FACTOR x the ratio (and only along
+    that axis); in the update the held axis is frozen at the prediction, while without the hold the same biased
+    rows move it as the dense Kalman step does."""
+    rng = np.random.default_rng(13)
+    prior, P = _prior(rng)
+    m = 400
+    H = rng.normal(size=(m, 6))
+    H[:, 0] *= 0.05  # x weakly observed
+    r_inv = np.full(m, 1.0 / 0.02 ** 2)
+    A = H.T @ (r_inv[:, None] * H)
+    L = np.sqrt(np.trace(A[3:, 3:]) / np.trace(A[:3, :3]))  # lever arm, rotation columns scaled by 1/L
+    D = np.diag([1.0, 1.0, 1.0, 1.0 / L, 1.0 / L, 1.0 / L])
+    lam, V = np.linalg.eigh(D @ A @ D)
+    r = lam[0] / lam[-1]
+    assert V[0, 0] ** 2 > 0.9 and lam[1] / lam[-1] > 10 * r  # one weak direction, along x
+    x_ax = np.array([[1.0, 0.0, 0.0]])
+    ratio = r / 2.0  # the x direction is just above the threshold
+    assert ieskf.weak_position_axes(A, ratio).shape == (0, 3)
+    held = ieskf.weak_position_axes(A, ratio, hold_axes=x_ax)
+    assert held.shape == (1, 3) and abs(abs(held[0, 0]) - 1.0) < 1e-3
+    assert ieskf.weak_position_axes(A, ratio, hold_axes=np.array([[0.0, 1.0, 0.0]])).shape == (0, 3)
+    assert ieskf.weak_position_axes(A, r / (1.2 * ieskf.WEAK_HOLD_FACTOR), hold_axes=x_ax).shape == (0, 3)
+    assert ieskf.weak_position_axes(A, r / (0.8 * ieskf.WEAK_HOLD_FACTOR), hold_axes=x_ax).shape == (1, 3)
+    z0 = 0.02 * rng.normal(size=m) + 0.3 * H[:, 0]  # the rows say: 0.3 m further along x
+
+    def fn(x):
+        return H, z0 - H @ x.boxminus(prior)[:6], r_inv
+    x0, _, i0 = ieskf.iterated_update(prior, P, fn, max_iter=1, suppress_ratio=ratio)
+    x1, P1, i1 = ieskf.iterated_update(prior, P, fn, max_iter=1, suppress_ratio=ratio, hold_axes=x_ax)
+    H18 = np.zeros((m, 18))
+    H18[:, :6] = H
+    K = P @ H18.T @ np.linalg.inv(H18 @ P @ H18.T + np.diag(1.0 / r_inv))
+    assert i0["n_frozen"] == 0 and np.abs(x0.boxminus(prior.boxplus(K @ z0))).max() < 1e-9
+    assert x0.p[0] - prior.p[0] > 0.2  # the weak rows moved the axis
+    a = i1["weak_axes"][0]
+    assert i1["n_frozen"] == 3 and abs(abs(a[0]) - 1.0) < 1e-3
+    assert abs((x1.p - prior.p) @ a) < 1e-10 and abs((x1.v - prior.v) @ a) < 1e-10
+    assert P1[0, 0] > 0.5 * P[0, 0]  # the held axis keeps its prior variance
+
+
 def test_axis_feature_planes_against_brute_force():
     """Local planes of the feature map: an end face (thin, along the axis' normal) gives the plane of a
     brute-force PCA of its neighbours, and the residual of a point off it; a query whose normal disagrees
@@ -201,3 +242,24 @@ def test_tunnel_20s_stays_on_the_axis():
     assert pipe.counters["axis_feature_rows"] > 0 and pipe.counters["zero_velocity_updates"] > 5
     assert np.linalg.norm(p[-1] - p[0]) > 50.0  # it really drives
     assert m["ate_rmse_m"] < 0.2
+
+
+def test_tunnel_20s_pvlio_keeps_the_axis():
+    """pvlio (range + bearing only) in the simulated tunnel (seed 0, 20 s, hdl32): without the incidence term its
+    along-axis information ratio sat just above the weak-axis threshold in the first seconds of driving, the
+    axis was released to the plain update, which dragged it with a shrinking P, and the end faces' rows were
+    gated out from then on: ATE 1.90 m (max 3.87; 60 s: 25.5 m). With the weak axis held (hysteresis,
+    ieskf.WEAK_HOLD_FACTOR): 0.072 m (max 0.105), loglio2 0.085 m on the same recording; bound as for loglio2."""
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.sim import generate
+
+    rec = generate("tunnel", seed=0, duration=20.0, lidar="hdl32")
+    params = dict(rec.params)
+    params["odometry.mode"] = "pvlio"
+    pipe, res, _ = run_pipeline_on_recording(rec, Config.from_flat(params))
+    m = ate_of(res, rec.gt)
+    print("pvlio tunnel 20 s ATE", m["ate_rmse_m"], "max", m["ate_max_m"], dict(pipe.counters))
+    assert pipe.mode == "pvlio" and pipe.counters["resets"] == 0 and m["coverage"] > 0.95
+    assert pipe.counters["axis_feature_rows"] > 0
+    assert m["ate_rmse_m"] < 0.2 and m["ate_max_m"] < 0.5

@@ -45,6 +45,12 @@ GRAVITY = 9.81
 # with rows aligned with a weak direction, that direction is frozen only if it has (lever-arm normalised) less
 # than this fraction of the strongest information: the aligned rows' information is used, however small
 ALIGNED_FREE_RATIO = 1e-7
+# hysteresis of the weak-axis decision: a translation-type direction along an axis the previous update found weak
+# stays weak until its (lever-arm normalised) information exceeds this many times the ratio that made it weak.
+# Measured, simulated 60 s hdl32 tunnel seed 0 in pvlio mode: the along-axis ratio sat just above the threshold
+# 0.003 (0.0032-0.0038) for the first 2 s of driving, the axis was released, the plain update dragged it 0.3 m with
+# a shrinking P, and the end faces' rows were gated out from then on (ATE 25.5 m; loglio2's ratio there: 0.0018)
+WEAK_HOLD_FACTOR = 3.0
 P_SL = slice(0, 3)
 THETA_SL = slice(3, 6)
 V_SL = slice(6, 9)
@@ -218,17 +224,27 @@ def _lever_scale(A):
     return np.r_[np.ones(3), np.full(3, 1.0 / L)]
 
 
-def _weak_subspace(A, ratio):
+def _weak_subspace(A, ratio, hold_axes=None, hold_factor=WEAK_HOLD_FACTOR):
     """The weak directions of a 6x6 information A over [p, theta], shared by the suppression, the frozen basis
     and the reported weak axes: d = `_lever_scale(A)`, (lam ascending, V) = eig(D A D), and
     weak = lam <= ratio x the largest (the largest floored at 1e-300 so a zero A makes every direction weak).
+
+    hold_axes (k, 3) unit world axes found weak before (hysteresis): an eigenvector whose translation part lies
+    along one of them, (a . V_p)^2 >= 1/2 (the translation-type test of `_frozen_basis`; the p block is not
+    scaled), is also weak while lam <= hold_factor x ratio x the largest.
     -> (d (6,), lam (6,), V (6, 6) columns, weak (6,) bool)."""
     d = _lever_scale(A)
     lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
-    return d, lam, V, lam <= ratio * max(lam[-1], 1e-300)
+    top = max(lam[-1], 1e-300)
+    weak = lam <= ratio * top
+    if hold_axes is not None and len(hold_axes):
+        held = (np.asarray(hold_axes, dtype=np.float64).reshape(-1, 3) @ V[:3, :]) ** 2  # (k, 6)
+        weak |= (lam <= hold_factor * ratio * top) & (held.max(axis=0) >= 0.5)
+    return d, lam, V, weak
 
 
-def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0, keep=None, A_ref=None):
+def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0, keep=None, A_ref=None,
+                              hold_axes=None):
     """Degeneracy-aware information: along weak directions only aligned rows keep their information.
 
     The 6x6 information mixes 1/m^2 and 1/rad^2; it is first scaled by the RMS lever arm (`_lever_scale`) so
@@ -242,12 +258,13 @@ def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0
     keep (m,) bool, given: the rows that keep their information along W are exactly these (the caller knows
     them, e.g. points selected for their normal along the weak axis and associated with a plane facing it);
     `align` is then ignored. A_ref, given: W are the weak directions of A_ref instead of A (the information
-    without the kept rows, which would otherwise hide the weakness they are there to cure).
+    without the kept rows, which would otherwise hide the weakness they are there to cure). hold_axes: see
+    `_weak_subspace`.
 
     -> (A', b', number of weak directions, number of rows that kept their information along W).
     """
     Aw = A if A_ref is None else A_ref
-    d, lam, V, weak = _weak_subspace(Aw, ratio)
+    d, lam, V, weak = _weak_subspace(Aw, ratio, hold_axes)
     n_weak = int(np.count_nonzero(weak))
     if n_weak == 0:
         return A, b, 0, 0
@@ -269,21 +286,22 @@ def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0
     return At_k / d[:, None] / d[None, :], bt_k / d, n_weak, int(graz.shape[0] - np.count_nonzero(graz))
 
 
-def weak_position_axes(A, ratio):
+def weak_position_axes(A, ratio, hold_axes=None):
     """Unit world axes (k, 3) of the translation-type weak directions of a 6x6 information A over [p, theta]
     (lever-arm normalised eigenvalues below `ratio` x the largest, translation part |W_p|^2 >= 1/2), as
-    `_frozen_basis` classifies them; (0, 3) when there is none."""
+    `_frozen_basis` classifies them; (0, 3) when there is none. hold_axes: axes found weak before, held up to
+    WEAK_HOLD_FACTOR x ratio (`_weak_subspace`)."""
     A = np.asarray(A, dtype=np.float64)
     if not np.isfinite(A).all() or np.trace(A) <= 0:
         return np.zeros((0, 3))
-    _, _, V, weak = _weak_subspace(A, ratio)
+    _, _, V, weak = _weak_subspace(A, ratio, hold_axes)
     if not weak.any():
         return np.zeros((0, 3))
     U, sv, _ = np.linalg.svd(V[:3, weak], full_matrices=False)
     return np.ascontiguousarray(U[:, sv ** 2 >= 0.5].T)
 
 
-def _frozen_basis(A, ratio, R):
+def _frozen_basis(A, ratio, R, hold_axes=None):
     """N (18, k), orthonormal: the error-state components left exactly at the prediction (Schmidt/"consider" update).
 
     The weak directions W of the lever-arm-normalised 6x6 information (as in `_suppress_weak_directions`) are
@@ -294,7 +312,7 @@ def _frozen_basis(A, ratio, R):
     exactly block-aligned, e.g. 0.012 on p_y), and with the large prior variance along the axis the update
     resolves mm residuals of those strong combinations by moving p (and v through Cov(p, v)) by decimetres.
     """
-    _, _, V, weak = _weak_subspace(A, ratio)
+    _, _, V, weak = _weak_subspace(A, ratio, hold_axes)
     if not weak.any():
         return np.zeros((DIM, 0))
     W = V[:, weak]
@@ -313,7 +331,7 @@ def _frozen_basis(A, ratio, R):
 
 def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, eps: float = 1e-3,
                     min_effective: int = 5, degenerate_ratio: float = 1e-2, suppress_ratio: float = 1e-2,
-                    suppress_align: float = 1.0, min_aligned: int = 3):
+                    suppress_align: float = 1.0, min_aligned: int = 3, hold_axes=None):
     """IKFoM/FAST-LIO2 iterated update (MAP of eq. (23)); returns (state, P, info).
 
     Each iteration calls ``measure_fn(x) -> (H (m,6) over [p, theta], z (m,), r_inv (m,)[, aligned (m,)])`` at the current
@@ -358,6 +376,12 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     axis for the next scan); info['n_aligned_rows']; 'degenerate' is also judged without flagged rows (the
     geometry is degenerate; the flagged rows are the remedy). Measured on the simulated 60 s hdl32 tunnel
     (with the pipeline's feature map and zero-velocity updates): ATE 34.6 -> 0.12 m (seed 0), 0.27 m (seed 1).
+
+    hold_axes (k, 3), optional: the world axes the previous update reported weak (its info['weak_axes']). A
+    translation-type direction along one of them stays weak until its information exceeds WEAK_HOLD_FACTOR x
+    suppress_ratio x the largest (hysteresis; `_weak_subspace`), for the suppression, the freeze and the weak axes
+    reported: a marginal crossing of the threshold does not hand the axis to the plain update, whose weak,
+    biased constraint would move it with a P that then understates the error.
 
     Fewer than `min_effective` rows at the first iteration: nothing is changed (copies of state and P are
     returned, info['skipped'] = True, info['degenerate'] = True). If the rows fall below `min_effective`
@@ -407,14 +431,14 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
                 # rows flagged as aligned with the weak directions keep their information there, the others
                 # lose their weak-direction part; only what is then still without information is frozen
                 A, b, info["n_suppressed"], info["n_aligned"] = _suppress_weak_directions(
-                    A, b, suppress_ratio, H, z, r_inv, keep=aligned, A_ref=A_raw)
+                    A, b, suppress_ratio, H, z, r_inv, keep=aligned, A_ref=A_raw, hold_axes=hold_axes)
                 if info["n_suppressed"]:
                     N = _frozen_basis(A, ALIGNED_FREE_RATIO, x_prop.R)
             else:
                 if suppress_align >= 1.0:
-                    N = _frozen_basis(A, suppress_ratio, x_prop.R)
+                    N = _frozen_basis(A, suppress_ratio, x_prop.R, hold_axes)
                 A, b, info["n_suppressed"], info["n_aligned"] = _suppress_weak_directions(
-                    A, b, suppress_ratio, H, z, r_inv, suppress_align)
+                    A, b, suppress_ratio, H, z, r_inv, suppress_align, hold_axes=hold_axes)
             if N is not None and N.shape[1] == 0:
                 N = None
         Pc = P_J[:, :6]
@@ -457,7 +481,8 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     x.R = so3.project_to_so3(x.R)
     eigs = _eigs(A)
     info.update(effective=m, hessian_eigs=eigs, degenerate=_is_degenerate(eigs["pos"], degenerate_ratio),
-                weak_axes=weak_position_axes(A, suppress_ratio) if suppress_ratio > 0 else np.zeros((0, 3)),
+                weak_axes=(weak_position_axes(A, suppress_ratio, hold_axes) if suppress_ratio > 0
+                           else np.zeros((0, 3))),
                 degenerate_rot=_is_degenerate(eigs["rot"], degenerate_ratio),
                 delta_norm=float(np.linalg.norm(delta)))
     return x, P_post, info

@@ -16,7 +16,9 @@ whose Ring FALS normal lies along it go to a small feature map (`_AxisFeatures`,
 faces concerned, e.g. a wall cabinet's end, are thinner than a leaf voxel of the map), and the next scans'
 such points are associated with those planes; their rows keep their information along the axis. Measured,
 simulated hdl32 tunnel, 60 s, SE(3)-aligned ATE: 34.6 m -> 0.12 m (seed 0), 0.27 m (seed 1), 0.29 m (seed 2).
-Scenes without a weak axis never select such points.
+Scenes without a weak axis never select such points. The axes an update reports weak are passed to the next
+one (`hold_axes`): an axis stays weak until its information is WEAK_HOLD_FACTOR times the threshold (the pvlio
+model, without the incidence term, puts the tunnel axis just above the threshold in the first seconds of driving).
 """
 from __future__ import annotations
 
@@ -434,7 +436,7 @@ class Pipeline:
         state, P, info = ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
             degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress,
-            suppress_align=cfg.odometry.degeneracy_align)
+            suppress_align=cfg.odometry.degeneracy_align, hold_axes=self._weak_axes)
         timings["ieskf"] = (time.perf_counter() - t3) * 1e3
         n_eff = int(info.get("effective", 0))
         status = "ok"
