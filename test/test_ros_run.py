@@ -115,25 +115,31 @@ def _start_and_stop(prefix: Path, exe: str, sig: int, tmp: Path) -> tuple:
     params.write_text(text.replace("voxel_size: 1.6", "voxel_size: 2"))
     env = dict(os.environ, PYTHONPATH=str(_site_packages(prefix)), AMENT_PREFIX_PATH=str(prefix),
                ROS_DOMAIN_ID=str(next_domain_id()))  # LD_LIBRARY_PATH etc. inherited
-    proc = subprocess.Popen([sys.executable, exe, "--ros-args", "--params-file", str(params)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines, ready = [], threading.Event()
+    return _signal_when(["--ros-args", "--params-file", str(params)], exe, env, "ready", sig, settle=0.3)
+
+
+def _signal_when(args: list, exe: str, env: dict, marker: str, sig: int, settle: float, wait: float = 2.0) -> tuple:
+    """Start `python exe args`, wait until a line contains `marker`, `settle` s later send `sig`.
+    Returns (returncode or None if still running `wait` s after the signal, seconds to exit, log text)."""
+    proc = subprocess.Popen([sys.executable, exe, *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines, seen = [], threading.Event()
 
     def reader():
         for line in proc.stdout:
             lines.append(line)
-            if "ready" in line:
-                ready.set()
+            if marker in line:
+                seen.set()
 
     th = threading.Thread(target=reader)
     th.start()
     try:
-        assert ready.wait(90), "node never logged its ready line:\n" + "".join(lines)
-        time.sleep(0.3)  # spinning
+        assert seen.wait(90), f"no line with {marker!r}:\n" + "".join(lines)
+        time.sleep(settle)
         t0 = time.monotonic()
         proc.send_signal(sig)
         try:
-            rc = proc.wait(timeout=2.0)
+            rc = proc.wait(timeout=wait)
         except subprocess.TimeoutExpired:
             rc = None
         dt = time.monotonic() - t0
@@ -216,34 +222,7 @@ sys.exit(odom_node.main([]))
 
 def test_executable_exits_promptly_while_the_worker_is_busy():
     env = dict(os.environ, ROS_DOMAIN_ID=str(next_domain_id()), LOGLIO2_NO_BACKGROUND_JIT="1")
-    proc = subprocess.Popen([sys.executable, "-c", _BUSY_NODE], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    lines, busy = [], threading.Event()
-
-    def reader():
-        for line in proc.stdout:
-            lines.append(line)
-            if "pipeline busy" in line:
-                busy.set()
-
-    th = threading.Thread(target=reader)
-    th.start()
-    try:
-        assert busy.wait(90), "the worker never started the scan:\n" + "".join(lines)
-        time.sleep(0.2)
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
-        try:
-            rc = proc.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            rc = None
-        dt = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        th.join(5)
-    text = "".join(lines)
+    rc, dt, text = _signal_when([_BUSY_NODE], "-c", env, "pipeline busy", signal.SIGINT, settle=0.2, wait=10.0)
     print(f"SIGINT to exit with the worker busy: {dt:.2f} s")
     assert rc == 0, f"exit code {rc} after {dt:.2f} s:\n{text}"
     assert dt < 2.0, f"{dt:.2f} s from SIGINT to exit:\n{text}"  # README: the node stops within 2 s
