@@ -39,10 +39,16 @@ def _truth_and_prior(rng):
     return true, prior, P
 
 
+def _h(R, p, points_body, normals, centers):
+    """Signed point-to-plane distance n^T (R p_b + p) - n^T q of eq. (22) (the pipeline takes it from the
+    voxel map's association; written out here as the tests' own measurement)."""
+    return np.einsum("ij,ij->i", normals, points_body @ R.T + p - centers)
+
+
 def _measure(points_body, normals, centers, sigma=0.02):
     def fn(x):
         H = ieskf.point_to_plane_jacobian(x.R, x.p, points_body, normals)
-        z = ieskf.point_to_plane_residual(x.R, x.p, points_body, normals, centers)
+        z = -_h(x.R, x.p, points_body, normals, centers)
         return H, z, np.full(z.shape[0], 1.0 / sigma ** 2)
     return fn
 
@@ -73,7 +79,6 @@ def test_point_to_plane_jacobian_matches_finite_differences():
     eps = 1e-6
     H_num = np.stack([(h(e) - h(-e)) / (2 * eps) for e in np.eye(6) * eps], axis=1)
     assert np.abs(H - H_num).max() < 1e-6
-    np.testing.assert_allclose(ieskf.point_to_plane_residual(R, p, pb, n, q), -h(np.zeros(6)), atol=1e-12)
 
 
 def test_converges_to_true_pose_on_three_planes():
@@ -134,7 +139,7 @@ def test_converged_update_is_the_map_of_eq_23():
 
     def res(xi):
         y = prior.boxplus(xi)
-        h = -ieskf.point_to_plane_residual(y.R, y.p, pb, nn, qq)
+        h = _h(y.R, y.p, pb, nn, qq)
         return np.r_[L_inv @ xi, h / sigma]
 
     sol = least_squares(res, np.zeros(18), xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")

@@ -135,19 +135,6 @@ def _p2p_jacobian_nb(R, points_body, normals):
     return H
 
 
-@njit(cache=True, nogil=True)
-def _p2p_residual_nb(R, p, points_body, normals, centers):
-    m = points_body.shape[0]
-    z = np.empty(m)
-    for j in range(m):
-        s = 0.0
-        for r in range(3):
-            pw = R[r, 0] * points_body[j, 0] + R[r, 1] * points_body[j, 1] + R[r, 2] * points_body[j, 2] + p[r]
-            s += normals[j, r] * (pw - centers[j, r])
-        z[j] = -s
-    return z
-
-
 def _f64c(a, shape_tail, name):
     a = np.ascontiguousarray(a, dtype=np.float64)
     if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
@@ -158,19 +145,12 @@ def _f64c(a, shape_tail, name):
 def point_to_plane_jacobian(R, p, points_body, normals) -> np.ndarray:
     """H (m, 6) = d(n^T p_w)/d[delta_p, delta_theta] with p_w = R p_b + p and R <- R Exp(delta_theta).
 
-    Rows are [n^T, ([p_b]x R^T n)^T]. `p` does not enter H (kept in the signature for symmetry with the
-    residual). Pair it with z = -(n^T p_w - n^T q), see the module docstring.
+    Rows are [n^T, ([p_b]x R^T n)^T]. `p` does not enter H and is unused (it goes once its last caller outside
+    core/, loglio2_ros/warmup.py, stops passing it). Pair H with the residual z = -(n^T p_w - n^T q) of the
+    association (module docstring); the tests compute that residual independently.
     """
     R = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
     return _p2p_jacobian_nb(R, _f64c(points_body, (3,), "points_body"), _f64c(normals, (3,), "normals"))
-
-
-def point_to_plane_residual(R, p, points_body, normals, centers) -> np.ndarray:
-    """z (m,) = -(n^T (R p_b + p) - n^T q): the residual of eq. (22) with the sign the filter expects."""
-    R = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
-    p = np.ascontiguousarray(p, dtype=np.float64).reshape(3)
-    return _p2p_residual_nb(R, p, _f64c(points_body, (3,), "points_body"), _f64c(normals, (3,), "normals"),
-                            _f64c(centers, (3,), "centers"))
 
 
 # ---------------------------------------------------------------------------------------------------------
