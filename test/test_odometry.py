@@ -152,3 +152,84 @@ def test_motion_ends_the_initialisation_window():
     results = _feed(p, rec)
     assert results[0].stamp < 1.5  # well before the 3 s window: motion was detected
     assert np.all(np.isfinite([r.p for r in results]))
+
+
+def test_bad_stamp_scans_dropped_counted_and_warned_once(short_rec, caplog):
+    import dataclasses
+    import logging
+
+    p = Pipeline(Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600})))
+    s = short_rec.scans[0]
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        for t in (np.nan, np.inf, -np.inf):
+            assert p.add_scan(dataclasses.replace(s, stamp=t)) == []
+    assert p.counters["scans_skipped_bad_stamp"] == 3
+    lines = [r for r in caplog.records if "scans_skipped_bad_stamp" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].levelno == logging.WARNING
+    assert p.counters["resets"] == 0 and len(p._scans) == 0
+
+
+def test_scan_order_and_outage_counters_always_in_the_summary(short_rec):
+    counters = Pipeline(Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))).summary()["counters"]
+    for k in ("scans_dropped_out_of_order", "scans_reordered", "imu_outages", "scans_imu_outage",
+              "scans_skipped_bad_stamp", "scans_skipped_future_stamp"):
+        assert counters[k] == 0
+
+
+def _raw_with_intensity(rec, n_scans, seed=0):
+    rng = np.random.default_rng(seed)
+    return [Scan(s.stamp, s.points, rng.uniform(0.0, 255.0, len(s.points)).astype(np.float32), s.ring, s.time, "s")
+            for s in rec.scans[:n_scans]]
+
+
+def test_registered_clouds_carry_the_input_intensity(short_rec):
+    """Without undistortion the kept points are the input points, so the registered clouds can be checked against
+    the input alone: each dense point's intensity is the intensity of the input point it came from (exactly), each
+    downsampled point's the mean over the kept input points of its leaf voxel (the centroid's voxel)."""
+    from scipy.spatial import cKDTree
+
+    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600, "odometry.undistort": False,
+                                                     "odometry.init_time": 0.0}))
+    p = Pipeline(cfg)
+    scans = _raw_with_intensity(short_rec, 8)
+    j, results = 0, []
+    imu = short_rec.imu
+    for s in scans:
+        while j < len(imu) and imu.t[j] <= s.stamp + s.time.max():
+            p.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
+            j += 1
+        results += p.add_scan(s)
+    results += p.flush()
+    by_stamp = {round(s.stamp + float(s.time.max()), 6): s for s in scans}
+    R_LI, t_LI = cfg.extrinsic
+    leaf = cfg.mapping.down_sample_size
+    checked = 0
+    for r in results:
+        s = by_stamp[round(r.stamp, 6)]
+        to_world = lambda x: ((x @ R_LI.T + t_LI) @ r.R.T + r.p)  # noqa: E731
+        assert r.intensity_world_dense.dtype == np.float32 and r.intensity_world.dtype == np.float32
+        assert r.intensity_world_dense.shape == (len(r.points_world_dense),)
+        assert r.intensity_world.shape == (len(r.points_world),)
+        # dense: every point is an input point, with its intensity
+        d, idx = cKDTree(to_world(s.points)).query(r.points_world_dense.astype(np.float64))
+        assert d.max() < 1e-4
+        np.testing.assert_array_equal(r.intensity_world_dense, s.intensity[idx])
+        if r.status == "init":  # the first map is not downsampled
+            np.testing.assert_array_equal(r.intensity_world, r.intensity_world_dense)
+            continue
+        # downsampled: leaf voxels of the kept input points (LiDAR frame), centroid and mean intensity
+        kept = np.unique(idx)
+        assert kept.shape[0] == idx.shape[0]
+        pts = s.points[kept]
+        keys, inv = np.unique(np.floor(pts / leaf).astype(np.int64), axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        cnt = np.bincount(inv)
+        cen = np.stack([np.bincount(inv, pts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
+        mean_i = np.bincount(inv, s.intensity[kept].astype(np.float64)) / cnt
+        assert len(r.points_world) == len(keys)
+        d, g = cKDTree(to_world(cen)).query(r.points_world.astype(np.float64))
+        assert d.max() < 1e-4 and np.unique(g).shape[0] == len(g)
+        np.testing.assert_allclose(r.intensity_world, mean_i[g], rtol=1e-6)
+        assert np.count_nonzero(cnt[g] >= 2) > 100  # many voxels really average several points
+        checked += 1
+    assert checked >= 3

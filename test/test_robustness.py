@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 
 import numpy as np
 import pytest
@@ -241,6 +242,120 @@ def test_scan_stamped_in_the_future_dropped_without_reset(rec, events, baseline,
     assert sum(v for k, v in pipe.counters.items() if k.startswith("scans_skipped")) == \
         1 + baseline[0].counters["scans_skipped_init"]
     assert_same_trajectory(baseline[1], results)
+
+
+# ------------------------------------------------------------------------------------------------ scan order
+def _scan_positions(events):
+    return [i for i, e in enumerate(events) if e[0] == "scan"]
+
+
+def test_scans_swapped_in_arrival_are_sorted_in_without_reset(rec, events, baseline, caplog):
+    """Scans 20 and 21 arrive in swapped order (best-effort QoS; the review's case, which reset the odometry and
+    restarted it while moving): the late scan is sorted into the buffer, where its successor still waits for its
+    IMU. No reset, one warning, and the run is the in-order run bit for bit."""
+    idx = _scan_positions(events)
+    ev = list(events)
+    ev[idx[20]], ev[idx[21]] = events[idx[21]], events[idx[20]]
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, ev)
+    assert pipe.counters["resets"] == 0 and not warnings_matching(caplog, "resetting")
+    assert pipe.counters["scans_reordered"] == 1 and pipe.counters["scans_dropped_out_of_order"] == 0
+    assert len(warnings_matching(caplog, "out of order")) == 1
+    assert_same_trajectory(baseline[1], results)
+
+
+def test_late_scans_after_a_newer_one_was_processed_are_dropped_and_counted(rec, events, baseline, caplog):
+    """Scans 20 and 30 arrive two scans late (after newer scans were processed) and scan 10 is sent again 1 s
+    later (0.5 s out of order, below the loop tolerance): all three are dropped and counted, one warning, no
+    reset; the other scans' poses stay within 1 cm of the in-order run (they lose at most one scan's map points)."""
+    idx = _scan_positions(events)
+    late = {idx[20]: idx[22], idx[30]: idx[32]}
+    ev = []
+    for i, e in enumerate(events):
+        if i in late:
+            continue
+        ev.append(e)
+        ev += [events[j] for j, after in late.items() if after == i]
+        if i == idx[15]:
+            ev.append(events[idx[10]])
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, ev)
+    assert pipe.counters["resets"] == 0 and not warnings_matching(caplog, "resetting")
+    assert pipe.counters["scans_dropped_out_of_order"] == 3
+    assert len(warnings_matching(caplog, "scans_dropped_out_of_order")) == 1
+    base = {r.stamp: r for r in baseline[1]}
+    assert len(results) == len(baseline[1]) - 2
+    assert all(r.stamp in base for r in results)
+    dp = max(float(np.linalg.norm(r.p - base[r.stamp].p)) for r in results)
+    print(f"largest position difference from the in-order run: {dp * 1e3:.2f} mm")
+    assert dp < 0.01
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < ate_of(baseline[1], rec.gt)["ate_rmse_m"] + 0.005
+
+
+def test_scan_stamp_far_backwards_still_resets(rec, events):
+    """Above the 1 s tolerance a backwards stamp is a loop: one reset (the looped-bag tests cover the rest)."""
+    idx = _scan_positions(events)
+    ev = events[:idx[30] + 1] + [events[idx[15]]]
+    pipe, _ = run_events(rec, ev)
+    assert pipe.counters["resets"] == 1 and pipe.counters["scans_dropped_out_of_order"] == 0
+
+
+# ------------------------------------------------------------------------------------------------ IMU outage
+OUTAGE = (2.0, 4.0)  # s: the IMU stream stops while driving at ~2.6 m/s and resumes 2 s later
+
+
+@pytest.fixture(scope="module")
+def imu_outage(rec, events):
+    t0, t1 = OUTAGE
+    handler = _ListHandler()
+    lg = logging.getLogger("loglio2_ros")
+    lg.addHandler(handler)
+    try:
+        pipe, results = run_events(rec, [e for e in events if not (e[0] == "imu" and t0 < e[1] < t1)])
+    finally:
+        lg.removeHandler(handler)
+    return pipe, results, [r for r in handler.records if r.levelno >= logging.WARNING]
+
+
+def test_imu_outage_is_logged_and_counted_as_such(rec, imu_outage):
+    """Scans keep their 0.1 s spacing while the IMU is quiet: an outage, not glitched stamps. One warning when
+    it starts, one when the IMU is back; imu_outages = 1; every scan that arrived more than the wait ahead of
+    the last IMU sample is counted in scans_imu_outage; none is dropped as a future stamp; the IMU-gap warning is
+    not repeated for each outage scan."""
+    pipe, results, records = imu_outage
+    cfg = _cfg(rec)
+    t0, t1 = OUTAGE
+    horizon = cfg.odometry.imu_wait + 2.0 / cfg.preprocess.scan_rate
+    last_imu = rec.imu.t[rec.imu.t <= t0][-1]
+    back = rec.imu.t[rec.imu.t >= t1][0]
+    expected = sum(1 for s in rec.scans if s.stamp > last_imu + horizon and s.stamp + float(s.time.max()) < back)
+    msgs = [r.getMessage() for r in records]
+    assert pipe.counters["imu_outages"] == 1
+    assert pipe.counters["scans_imu_outage"] == expected >= 10
+    assert pipe.counters["scans_skipped_future_stamp"] == 0 and pipe.counters["resets"] == 0
+    assert len([m for m in msgs if "IMU outage" in m]) == 1
+    assert len([m for m in msgs if m.startswith("IMU back")]) == 1
+    n_gap_lines = len([m for m in msgs if "IMU gap" in m])
+    assert n_gap_lines <= horizon * cfg.preprocess.scan_rate + 1 < pipe.counters["imu_gaps"]
+
+
+def test_imu_outage_scans_processed_and_trajectory_sane(rec, baseline, imu_outage):
+    """Through the outage the scans are processed without IMU (last sample held, P inflated, the LiDAR update
+    correcting every scan): none is lost, the covariance grows during the outage, and the poses stay within
+    10 cm of the clean run's (measured 5.5 cm at most, 2.3 cm at the end; 10 cm is 2 % of the 5 m driven in the
+    outage and a fifth of a map leaf voxel, so the map stays consistent), 3 cm by the end of the recording."""
+    pipe, results, _ = imu_outage
+    t0, t1 = OUTAGE
+    assert_finite(results)
+    base = {round(r.stamp, 6): r for r in baseline[1]}
+    assert [round(r.stamp, 6) for r in results] == list(base)
+    dp = np.array([np.linalg.norm(r.p - base[round(r.stamp, 6)].p) for r in results])
+    print(f"position difference from the clean run: max {dp.max() * 100:.1f} cm, last {dp[-1] * 100:.1f} cm")
+    assert dp.max() < 0.10 and dp[-1] < 0.03
+    during = [r for r in results if t0 + 0.5 < r.stamp < t1]
+    ratio = max(np.trace(r.cov6[:3, :3]) / np.trace(base[round(r.stamp, 6)].cov6[:3, :3]) for r in during)
+    assert ratio > 1.5
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05
 
 
 def _from(events, t0):
@@ -718,9 +833,37 @@ def test_divergence_guard_resets_with_a_log_line(rec, diverged):
     cfg = _cfg(rec)
     assert_finite(results)
     assert pipe.counters["divergence_resets"] >= 1
-    assert [r for r in records if "diverged" in r.getMessage() and r.levelno >= logging.WARNING]
+    lines = [r.getMessage() for r in records if "diverged" in r.getMessage() and r.levelno >= logging.WARNING]
+    assert lines
+    # the reason `ieskf.implausibility` gives, not a fixed text: here the velocity the +90 m/s^2 fault builds up
+    assert all(re.search(r"state diverged at [0-9.]+ \(\|v\| = [0-9.]+ m/s > 50\)", m) for m in lines), lines
     assert all(np.linalg.norm(r.v) <= cfg.odometry.max_velocity for r in results)  # nothing absurd published
     assert any(r.stamp > 3.5 for r in results)  # and it keeps publishing
+
+
+def test_non_finite_covariance_resets_with_its_reason(rec, events, monkeypatch, caplog):
+    """A covariance gone non-finite in the update (the state itself plausible) is a divergence too: reset, and the
+    log line says why."""
+    import loglio2_ros.core.odometry as odo
+
+    real = odo.ieskf.iterated_update
+    calls = {"n": 0}
+
+    def poisoned(state, P, *a, **kw):
+        x, P_post, info = real(state, P, *a, **kw)
+        calls["n"] += 1
+        if calls["n"] == 20:
+            P_post = P_post.copy()
+            P_post[7, 7] = np.nan
+        return x, P_post, info
+
+    monkeypatch.setattr(odo.ieskf, "iterated_update", poisoned)
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, events)
+    assert pipe.counters["divergence_resets"] == 1
+    assert len(warnings_matching(caplog, "state diverged")) == 1
+    assert warnings_matching(caplog, "(non-finite covariance)")
+    assert_finite(results)
 
 
 def test_after_a_divergence_reset_the_odometry_tracks_again(rec, diverged):

@@ -48,7 +48,8 @@ STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_
                      "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
                      "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
                      "no_effective_points", "bag_messages_skipped", "zero_velocity_updates", "axis_feature_rows",
-                     "axis_feature_points")
+                     "axis_feature_points", "scans_dropped_out_of_order", "scans_reordered", "imu_outages",
+                     "scans_imu_outage")
 
 
 ZUPT_SIGMA = 0.01  # m/s, zero-velocity pseudo-measurement at the initial rest
@@ -65,6 +66,10 @@ FEATURE_THICKNESS = 0.03  # m, maximum RMS distance of the neighbours from their
 FEATURE_MAX_POINTS = 20000
 FEATURE_MAX_CANDIDATES = 400
 
+# LiDAR stamps: a scan older than the newest one by less than this (s) is late (best-effort QoS reorders), not a
+# loop: sorted into the buffer when its predecessors are not processed yet, else dropped and counted. A larger
+# backwards step is a looped bag (reset). The IMU has the same tolerance (`add_imu`).
+SCAN_REORDER_TOLERANCE = 1.0
 STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
 
 
@@ -75,7 +80,10 @@ class ScanResult:
     p: np.ndarray
     v: np.ndarray
     quat: np.ndarray  # (x, y, z, w)
-    cov6: np.ndarray  # pose covariance, ROS order [x y z rx ry rz]
+    # pose covariance over [p, theta], ROS order [x y z rx ry rz]; theta is the body-frame right perturbation
+    # R Exp(theta) (core/ieskf.py), so the rotation block is in body axes: `ros/messages.pose_covariance_world`
+    # turns it into the odom-frame covariance /Odometry carries
+    cov6: np.ndarray
     omega: np.ndarray  # body angular velocity (bias corrected)
     points_world: np.ndarray  # (N, 3) float32, downsampled, registered
     points_world_dense: np.ndarray  # (M, 3) float32, all kept points, registered
@@ -83,6 +91,10 @@ class ScanResult:
     degenerate: bool = False
     n_effective: int = 0
     status: str = "ok"  # ok | init | no_effective_points | reset
+    # (N,) float32 aligned with points_world: the mean intensity of each leaf voxel's members
+    intensity_world: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # (M,) float32 aligned with points_world_dense: each kept point's own intensity (0 when the cloud has none)
+    intensity_world_dense: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
 
 class _AxisFeatures:
@@ -199,7 +211,12 @@ class Pipeline:
         self._imu_a: Deque[np.ndarray] = collections.deque()
         self._scans: Deque[Scan] = collections.deque()
         self._last_imu_t = -np.inf
-        self._last_scan_stamp = -np.inf
+        self._last_scan_stamp = -np.inf  # newest scan stamp buffered
+        self._last_taken_stamp = -np.inf  # newest scan stamp taken out of the buffer (processed or consumed)
+        self._future_stamp = None  # stamp of the last scan dropped as ahead of the IMU (see `add_scan`)
+        self._outage_since = None  # newest IMU stamp when an IMU outage was declared (None: no outage)
+        self._outage_scans = 0  # scans of the current outage
+        self._outage_until = -np.inf  # stamp of the first IMU sample after the last outage
         self._initializer = ImuInitializer(min_samples=self.cfg.odometry.init_imu_samples)
         self.state = None
         self.P = None
@@ -270,6 +287,12 @@ class Pipeline:
                                        "|acc| > odometry.max_acc = %.1f m/s^2; counted in imu_dropped_saturated)",
                             self.cfg.odometry.max_gyro, self.cfg.odometry.max_acc)
             return
+        if self._outage_since is not None and t >= self._last_scan_stamp - self._imu_horizon():
+            # back when it has caught up with the scans (an IMU lagging by more than the wait stays an outage)
+            log.warning("IMU back at %.3f after an outage of %.2f s: %d scans arrived meanwhile (processed without "
+                        "IMU, counted in scans_imu_outage)", t, t - self._outage_since, self._outage_scans)
+            self._outage_since = None
+            self._outage_until = t
         self._imu_t.append(t)
         self._imu_g.append(gyro)
         self._imu_a.append(acc)
@@ -280,24 +303,83 @@ class Pipeline:
             self.add_imu(imu.t[i], imu.gyro[i], imu.acc[i])
 
     def add_scan(self, scan: Scan) -> List[ScanResult]:
-        """Buffer a scan; process every buffered scan whose IMU coverage is complete."""
+        """Buffer a scan; process every buffered scan whose IMU coverage is complete.
+
+        Stamps, in this order:
+        - not finite: dropped (scans_skipped_bad_stamp, one warning).
+        - older than the newest scan by more than SCAN_REORDER_TOLERANCE: a looped bag, `reset`.
+        - older than the newest scan by less (a late scan, e.g. best-effort QoS): sorted into the buffer when it
+          ends after the last scan taken out of it (scans_reordered), else dropped (scans_dropped_out_of_order);
+          one warning each, then counted.
+        - more than `odometry.imu_wait` + 2 scan periods ahead of the newest IMU sample: a single scan that far
+          ahead of the previous one too is a glitched stamp, dropped (scans_skipped_future_stamp); scans that keep
+          their normal spacing mean the IMU has gone quiet: an IMU outage (imu_outages, one warning at its start,
+          one when the IMU is back). Outage scans (scans_imu_outage) are buffered as usual and, after waiting
+          `odometry.imu_wait` for IMU, processed without it (also counted in scans_imu_late): the propagation
+          holds the last IMU sample with the process noise inflated (`imu.propagate` gap handling), and the LiDAR
+          update corrects the pose scan by scan. The IMU-gap warning is not repeated for each of them.
+        """
         self.scans_received += 1
         stamp = float(scan.stamp)
         if not np.isfinite(stamp):
             self.counters["scans_skipped_bad_stamp"] += 1
+            self._warn_once("bad_stamp", "scan with a non-finite stamp (%s) dropped (counted in "
+                                         "scans_skipped_bad_stamp)", stamp)
             return []
-        if stamp < self._last_scan_stamp - 1e-3:
-            self.reset(f"LiDAR stamp jumped backwards by {self._last_scan_stamp - stamp:.3f} s (looped bag?)")
-        horizon = self.cfg.odometry.imu_wait + 2.0 / self.cfg.preprocess.scan_rate
+        back = self._last_scan_stamp - stamp
+        if back > SCAN_REORDER_TOLERANCE:
+            self.reset(f"LiDAR stamp jumped backwards by {back:.3f} s (looped bag?)")
+        elif back > 1e-3:
+            return self._add_late_scan(scan, stamp, back)
+        horizon = self._imu_horizon()
         if np.isfinite(self._last_imu_t) and stamp > self._last_imu_t + horizon:
-            # ahead of the live IMU clock by more than the wait: a glitched stamp. Queuing it would push the scans
-            # before it out without IMU and make the next good scan look like a loop (a reset).
-            self.counters["scans_skipped_future_stamp"] += 1
-            self._warn_once("future", "scan stamped %.3f s ahead of the newest IMU sample dropped "
-                                      "(counted in scans_skipped_future_stamp)", stamp - self._last_imu_t)
-            return []
+            # spaced like the scans before it (or like the last scan dropped here): the IMU is quiet, not the stamp
+            prev = self._last_scan_stamp if self._future_stamp is None else max(self._last_scan_stamp,
+                                                                                self._future_stamp)
+            if not (stamp - prev <= horizon):
+                # ahead of the live IMU clock and of the scans: a glitched stamp. Queuing it would push the scans
+                # before it out without IMU and make the next good scan look like a loop (a reset).
+                self._future_stamp = stamp
+                self.counters["scans_skipped_future_stamp"] += 1
+                self._warn_once("future", "scan stamped %.3f s ahead of the newest IMU sample (and %.3f s after the "
+                                          "previous scan) dropped (counted in scans_skipped_future_stamp)",
+                                stamp - self._last_imu_t, stamp - self._last_scan_stamp)
+                return []
+            if self._outage_since is None:
+                self._outage_since = self._last_imu_t
+                self._outage_scans = 0
+                self.counters["imu_outages"] += 1
+                log.warning("IMU outage: the newest IMU sample (%.3f) is %.2f s older than the scan at %.3f while "
+                            "scans keep arriving; scans are processed without IMU (last sample held, P inflated) "
+                            "until it is back (counted in scans_imu_outage)", self._last_imu_t,
+                            stamp - self._last_imu_t, stamp)
+            self._outage_scans += 1
+            self.counters["scans_imu_outage"] += 1
+        self._future_stamp = None
         self._last_scan_stamp = stamp
         self._scans.append(scan)
+        return self._take_ready() + self._drain(final=False)
+
+    def _imu_horizon(self) -> float:
+        """How far (s) a scan may be ahead of the newest IMU sample before it is a glitch or an IMU outage."""
+        return self.cfg.odometry.imu_wait + 2.0 / self.cfg.preprocess.scan_rate
+
+    def _add_late_scan(self, scan: Scan, stamp: float, back: float) -> List[ScanResult]:
+        """A scan older than the newest buffered one by less than SCAN_REORDER_TOLERANCE (see `add_scan`)."""
+        end_guess = stamp + self._scan_span(scan)
+        t_last = self._t_last if self._t_last is not None else -np.inf
+        if stamp <= self._last_taken_stamp + 1e-3 or end_guess <= t_last:
+            self.counters["scans_dropped_out_of_order"] += 1
+            self._warn_once("scan_order", "scan arriving %.3f s out of order, after a newer scan was processed, "
+                                          "dropped (counted in scans_dropped_out_of_order)", back)
+            return []
+        self.counters["scans_reordered"] += 1
+        self._warn_once("scan_reorder", "scan arriving %.3f s out of order sorted into the buffer (counted in "
+                                        "scans_reordered)", back)
+        i = len(self._scans)
+        while i > 0 and self._scans[i - 1].stamp > stamp:
+            i -= 1
+        self._scans.insert(i, scan)
         return self._take_ready() + self._drain(final=False)
 
     def flush(self) -> List[ScanResult]:
@@ -315,6 +397,7 @@ class Pipeline:
             if not (covered or waited_out or final):
                 break
             self._scans.popleft()
+            self._last_taken_stamp = max(self._last_taken_stamp, float(scan.stamp))
             if not covered:
                 self.counters["scans_imu_late"] += 1
                 self._warn_once("imu_late", "scan processed without IMU up to its end (IMU late or missing; "
@@ -400,7 +483,8 @@ class Pipeline:
             self._update_map(pts_l, cov_l, ps.normals)
             timings["total"] = (time.perf_counter() - t0) * 1e3
             self.scans_processed += 1
-            return self._result(scan_end, pts_l, pts_l, timings, status="init", n_eff=0, degenerate=False)
+            return self._result(scan_end, pts_l, pts_l, timings, status="init", n_eff=0, degenerate=False,
+                                intensity_ds=ps.intensity, intensity_dense=ps.intensity)
 
         # --- forward propagation (FAST-LIO2 midpoint) and backward undistortion to the scan end
         t1 = time.perf_counter()
@@ -409,7 +493,9 @@ class Pipeline:
             last_sample=self._last_sample, max_gap=cfg.odometry.imu_max_gap)
         if traj.gap_s > cfg.odometry.imu_max_gap:
             self.counters["imu_gaps"] += 1
-            log.warning("IMU gap of %.3f s before the scan at %.3f: propagated with the last sample, P inflated",
+            # an outage's scans (and the first one after it) were announced by the outage's own two log lines
+            in_outage = self._outage_since is not None or self._t_last < self._outage_until
+            (log.debug if in_outage else log.warning)("IMU gap of %.3f s before the scan at %.3f: propagated with the last sample, P inflated",
                         traj.gap_s, scan_end)
         if len(imu):
             self._last_sample = (imu.t[-1], imu.gyro[-1], imu.acc[-1])
@@ -422,9 +508,10 @@ class Pipeline:
         # --- downsampling and point covariance (§IV)
         t2 = time.perf_counter()
         if cfg.mapping.down_sample_size > 0:
-            pts_ds, _, nrm_ds = pre.voxel_downsample(pts_l, ps.times, ps.normals, cfg.mapping.down_sample_size)[:3]
+            pts_ds, _, nrm_ds, int_ds = pre.voxel_downsample(pts_l, ps.times, ps.normals, cfg.mapping.down_sample_size,
+                                                             intensity=ps.intensity)  # mean per leaf voxel
         else:
-            pts_ds, nrm_ds = pts_l, ps.normals
+            pts_ds, nrm_ds, int_ds = pts_l, ps.normals, ps.intensity
         cov_rb = self._lidar_covariance(pts_ds, None, None)  # range + bearing, eq. (5) without the surface terms
         feat = self._feature_candidates(pts_l, ps.normals, state)
         timings["downsample"] = (time.perf_counter() - t2) * 1e3
@@ -451,10 +538,11 @@ class Pipeline:
         if self._at_rest:  # after the LiDAR update: a sensor moving smoothly looks static to the IMU, not to the LiDAR
             state, P = self._rest_update(state, P, imu, p_prior, scan_end)
 
-        # --- divergence guard
-        if not ieskf.state_is_plausible(state, max_velocity=cfg.odometry.max_velocity):
+        # --- divergence guard (state and covariance)
+        why = ieskf.implausibility(state, max_velocity=cfg.odometry.max_velocity, P=P)
+        if why is not None:
             self.counters["divergence_resets"] += 1
-            self.reset("state diverged (velocity or bias beyond physical bounds)", finish_pending=False)
+            self.reset(f"state diverged at {scan_end:.3f} ({why})", finish_pending=False)
             return None
         self.state, self.P, self._t_last = state, P, scan_end
         self._scans_since_init += 1
@@ -479,7 +567,8 @@ class Pipeline:
         for k, v in timings.items():
             self.timings[k].append(v)
         self.scans_processed += 1
-        return self._result(scan_end, pts_ds, pts_l, timings, status=status, n_eff=n_eff, degenerate=degenerate)
+        return self._result(scan_end, pts_ds, pts_l, timings, status=status, n_eff=n_eff, degenerate=degenerate,
+                            intensity_ds=int_ds, intensity_dense=ps.intensity)
 
     # ------------------------------------------------------------------ helpers of `process`
     def _init_span(self) -> float:
@@ -641,14 +730,18 @@ class Pipeline:
         self.voxel_map.update(p_w, cov_w, normals_w, sensor_pos=sensor)
         self.voxel_map.prune(state.p)
 
-    def _result(self, stamp, pts_ds, pts_dense, timings, status, n_eff, degenerate) -> ScanResult:
+    def _result(self, stamp, pts_ds, pts_dense, timings, status, n_eff, degenerate, intensity_ds,
+                intensity_dense) -> ScanResult:
+        """The registered clouds (world frame, float32) with their intensities (float32, aligned row by row)."""
         s = self.state
+        f32 = lambda a: np.asarray(a, dtype=np.float32).reshape(-1)  # noqa: E731
         T = lambda pts: ((pts @ self.R_LI.T + self.t_LI) @ s.R.T + s.p).astype(np.float32)  # noqa: E731
         omega = np.zeros(3) if self._last_sample is None else np.asarray(self._last_sample[1]) - s.bg
         return ScanResult(stamp=stamp, R=s.R.copy(), p=s.p.copy(), v=s.v.copy(), quat=so3.quat_from_matrix(s.R),
                           cov6=self.P[0:6, 0:6].copy(), omega=omega, points_world=T(pts_ds),
                           points_world_dense=T(pts_dense), timings_ms=timings, degenerate=degenerate,
-                          n_effective=n_eff, status=status)
+                          n_effective=n_eff, status=status, intensity_world=f32(intensity_ds),
+                          intensity_world_dense=f32(intensity_dense))
 
     def summary(self) -> dict:
         """Scans, per-stage timing (mean/p95 ms), counters (the standard ones always present), map, mode."""
