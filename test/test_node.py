@@ -102,6 +102,19 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
     assert tr.header.frame_id == "camera_init" and tr.child_frame_id == "body"
     assert np.allclose([tr.transform.translation.x, tr.transform.translation.y], odo[-1][1][:2])
     assert n_clouds == len(odo)
+    # the registered cloud carries intensity (RViz colours by it): float32 after x, y, z, within the input's range
+    from sensor_msgs.msg import PointCloud2
+
+    from loglio2_ros.io.pointcloud import structured_view
+
+    clouds = _read_record(record, "/cloud_registered", PointCloud2)
+    names = [(f.name, f.offset, f.datatype) for f in clouds[-1][1].fields]
+    assert names == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)]
+    inten = structured_view(clouds[-1][1])["intensity"]
+    with open_bag(sim_recording["bag"]) as reader:
+        lo, hi = zip(*[(x.intensity.min(), x.intensity.max()) for kind, x in
+                       reader.records(cfg.common.lid_topic, cfg.common.imu_topic) if kind == "scan"])
+    assert inten.shape[0] > 1000 and min(lo) <= inten.min() and inten.max() <= max(hi) and np.std(inten) > 1.0
 
     # the offline runner on the same bag gives the same trajectory (within 1 mm; in fact bit for bit)
     _, results, _, _ = run_pipeline_on_bag(sim_recording["bag"], cfg, progress=False)
@@ -395,6 +408,69 @@ def test_odometry_message_frames_covariance_and_twist():
     assert np.allclose(so3.matrix_from_quat(np.array([q.x, q.y, q.z, q.w])), res.R)
     t, xyz, quat = conv.odometry_to_tum_row(msg)
     assert t == pytest.approx(5.25) and np.allclose(xyz, res.p)
+
+
+def _voxel_means(points, values, leaf):
+    """(centroids, mean values, member counts) of the leaf voxels floor(p / leaf)."""
+    _, inv = np.unique(np.floor(points / leaf).astype(np.int64), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    cnt = np.bincount(inv)
+    cen = np.stack([np.bincount(inv, points[:, k]) for k in range(3)], axis=1) / cnt[:, None]
+    return cen, np.bincount(inv, values.astype(np.float64)) / cnt, cnt
+
+
+def test_registered_cloud_message_carries_the_input_intensity():
+    """/cloud_registered of a pipeline result on scans with known random intensities (no undistortion, so the kept
+    points are input points): fields x, y, z, intensity (float32, 16 bytes a point); the dense cloud's intensity is
+    each input point's own, the downsampled cloud's the mean over the kept input points of each leaf voxel."""
+    from scipy.spatial import cKDTree
+    from sensor_msgs.msg import PointCloud2
+
+    from loglio2_ros.core.measurements import Scan
+    from loglio2_ros.core.odometry import Pipeline
+    from loglio2_ros.io.pointcloud import structured_view
+    from loglio2_ros.sim import generate
+
+    rec = generate("street", seed=2, duration=0.8, lidar="hdl32", n_cols=600, t_rest=0.5)
+    cfg = Config.from_flat(dict(rec.params, **{"preprocess.Horizon_SCAN": 600, "odometry.undistort": False,
+                                               "odometry.init_time": 0.0}))
+    rng = np.random.default_rng(7)
+    pipe, results, scans, j = Pipeline(cfg), [], {}, 0
+    for s in rec.scans[:4]:
+        s = Scan(s.stamp, s.points, rng.uniform(0.0, 100.0, len(s.points)).astype(np.float32), s.ring, s.time, "s")
+        scans[round(s.stamp + float(s.time.max()), 6)] = s  # a result's stamp is its scan's end
+        while j < len(rec.imu) and rec.imu.t[j] <= s.stamp + s.time.max():
+            pipe.add_imu(rec.imu.t[j], rec.imu.gyro[j], rec.imu.acc[j])
+            j += 1
+        results += pipe.add_scan(s)
+    r = next(r for r in results if r.status == "ok")
+    s = scans[round(r.stamp, 6)]
+    R_LI, t_LI = cfg.extrinsic
+    world = lambda x: (x @ R_LI.T + t_LI) @ r.R.T + r.p  # noqa: E731
+
+    dense = conv.result_cloud_msg(r, dense=True, frame_id="camera_init")
+    ds = conv.result_cloud_msg(r, dense=False, frame_id="camera_init")
+    for msg in (dense, ds):
+        assert isinstance(msg, PointCloud2) and msg.header.frame_id == "camera_init"
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == \
+            [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1)]
+        assert msg.point_step == 16 and msg.is_dense
+    a = structured_view(dense)
+    xyz = np.stack([a["x"], a["y"], a["z"]], axis=1).astype(np.float64)
+    d, idx = cKDTree(world(s.points)).query(xyz)
+    assert len(a) > 1000 and d.max() < 1e-4 and np.unique(idx).shape[0] == len(idx)
+    np.testing.assert_array_equal(a["intensity"], s.intensity[idx])  # exact: each point's own
+    b = structured_view(ds)
+    cen, mean_i, cnt = _voxel_means(s.points[idx], s.intensity[idx], cfg.mapping.down_sample_size)
+    d, g = cKDTree(world(cen)).query(np.stack([b["x"], b["y"], b["z"]], axis=1).astype(np.float64))
+    assert len(b) == len(cen) and d.max() < 1e-4
+    np.testing.assert_allclose(b["intensity"], mean_i[g], rtol=1e-6)  # the voxel mean
+    assert np.count_nonzero(cnt[g] >= 2) > 100
+    # without intensity the layout stays x, y, z
+    plain = conv.cloud_msg(r.points_world, r.stamp)
+    assert [f.name for f in plain.fields] == ["x", "y", "z"] and plain.point_step == 12
+    with pytest.raises(ValueError):
+        conv.cloud_msg(r.points_world, r.stamp, intensity=np.zeros(3))
 
 
 def test_odometry_covariance_is_the_world_frame_perturbation_monte_carlo():

@@ -13,6 +13,9 @@ from typing import Any, Tuple
 
 import numpy as np
 
+# /cloud_registered point layout (little endian, packed: x y z intensity, 16 bytes)
+CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+
 
 def split_stamp(t: float) -> Tuple[int, int]:
     """Float seconds -> (sec, nanosec) with nanosec in [0, 1e9)."""
@@ -127,14 +130,36 @@ def transform_stamped(res, frame_id: str = "camera_init", child_frame_id: str = 
     return msg
 
 
-def cloud_msg(points: np.ndarray, t: float, frame_id: str = "camera_init"):
-    """PointCloud2 (x, y, z float32) of registered points, via io.pointcloud.to_pointcloud2."""
+def cloud_msg(points: np.ndarray, t: float, frame_id: str = "camera_init", intensity=None):
+    """PointCloud2 of registered points via io.pointcloud.to_pointcloud2: fields x, y, z (float32) and, when
+    `intensity` (N,) is given, a float32 `intensity` (RViz colours by it; FAST-LIO2 / LOG-LIO2 publish it too),
+    16 bytes a point."""
     from sensor_msgs.msg import PointCloud2
 
     from loglio2_ros.io.pointcloud import to_pointcloud2
 
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    return to_pointcloud2(pts, split_stamp(t), frame_id, PointCloud2, is_dense=True)
+    if intensity is None:
+        return to_pointcloud2(pts, split_stamp(t), frame_id, PointCloud2, is_dense=True)
+    inten = np.asarray(intensity, dtype=np.float32).reshape(-1)
+    if inten.shape[0] != pts.shape[0]:
+        raise ValueError(f"intensity has {inten.shape[0]} values for {pts.shape[0]} points")
+    arr = np.empty(pts.shape[0], dtype=CLOUD_DTYPE)
+    arr["x"], arr["y"], arr["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    arr["intensity"] = inten
+    return to_pointcloud2(arr, split_stamp(t), frame_id, PointCloud2, is_dense=True)
+
+
+def result_cloud_msg(res, dense: bool, frame_id: str = "camera_init"):
+    """/cloud_registered of a ScanResult: the dense or the downsampled registered cloud with its intensity
+    (x, y, z only when the result carries no intensity aligned with the points). None when it has no point."""
+    pts = res.points_world_dense if dense else res.points_world
+    if pts is None or len(pts) == 0:
+        return None
+    inten = getattr(res, "intensity_world_dense" if dense else "intensity_world", None)
+    if inten is not None and len(inten) != len(pts):
+        inten = None
+    return cloud_msg(pts, res.stamp, frame_id, intensity=inten)
 
 
 def tf_message(t: float, p, quat, frame_id: str = "camera_init", child_frame_id: str = "body"):

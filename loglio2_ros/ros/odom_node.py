@@ -126,7 +126,9 @@ def _strip(res):
     """A ScanResult without its point arrays (kept for the run summary; bounded memory)."""
     try:
         return dataclasses.replace(res, points_world=np.zeros((0, 3), np.float32),
-                                   points_world_dense=np.zeros((0, 3), np.float32))
+                                   points_world_dense=np.zeros((0, 3), np.float32),
+                                   intensity_world=np.zeros(0, np.float32),
+                                   intensity_world_dense=np.zeros(0, np.float32))
     except TypeError:
         return res
 
@@ -349,9 +351,9 @@ class OdomNode(Node):
             if self.pub_path.get_subscription_count():
                 self.pub_path.publish(self.path_msg)
         if self.pub_cloud is not None and self.pub_cloud.get_subscription_count():
-            pts = res.points_world_dense if self.config.publish.dense_publish_en else res.points_world
-            if pts is not None and len(pts):
-                self.pub_cloud.publish(conv.cloud_msg(pts, res.stamp, self.odom_frame))
+            msg = conv.result_cloud_msg(res, self.config.publish.dense_publish_en, self.odom_frame)
+            if msg is not None:
+                self.pub_cloud.publish(msg)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(conv.transform_stamped(res, self.odom_frame, self.body_frame))
         self._count("results_published")
