@@ -170,7 +170,8 @@ def test_bad_stamp_scans_dropped_counted_and_warned_once(short_rec, caplog):
 
 
 def test_scan_order_and_outage_counters_always_in_the_summary(short_rec):
-    counters = Pipeline(Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))).summary()["counters"]
+    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))
+    counters = Pipeline(cfg).summary()["counters"]
     for k in ("scans_dropped_out_of_order", "scans_reordered", "imu_outages", "scans_imu_outage",
               "scans_skipped_bad_stamp", "scans_skipped_future_stamp"):
         assert counters[k] == 0

@@ -19,6 +19,11 @@ simulated hdl32 tunnel, 60 s, SE(3)-aligned ATE: 34.6 m -> 0.12 m (seed 0), 0.27
 Scenes without a weak axis never select such points. The axes an update reports weak are passed to the next
 one (`hold_axes`): an axis stays weak until its information is WEAK_HOLD_FACTOR times the threshold (the pvlio
 model, without the incidence term, puts the tunnel axis just above the threshold in the first seconds of driving).
+
+Input timing (`add_scan`): a scan up to SCAN_REORDER_TOLERANCE late is sorted in or dropped, never a reset; an
+IMU that goes quiet while the scans keep coming is an IMU outage, bridged by LiDAR-corrected propagation with
+the last sample held (measured, 2 s outage while driving on the 4.5 s street of test_robustness: within 5.5 cm
+of the clean run, 2.3 cm once the IMU is back).
 """
 from __future__ import annotations
 
@@ -495,8 +500,9 @@ class Pipeline:
             self.counters["imu_gaps"] += 1
             # an outage's scans (and the first one after it) were announced by the outage's own two log lines
             in_outage = self._outage_since is not None or self._t_last < self._outage_until
-            (log.debug if in_outage else log.warning)("IMU gap of %.3f s before the scan at %.3f: propagated with the last sample, P inflated",
-                        traj.gap_s, scan_end)
+            (log.debug if in_outage else log.warning)(
+                "IMU gap of %.3f s before the scan at %.3f: propagated with the last sample, P inflated",
+                traj.gap_s, scan_end)
         if len(imu):
             self._last_sample = (imu.t[-1], imu.gyro[-1], imu.acc[-1])
         if cfg.odometry.undistort and ps.has_time:
@@ -508,8 +514,8 @@ class Pipeline:
         # --- downsampling and point covariance (§IV)
         t2 = time.perf_counter()
         if cfg.mapping.down_sample_size > 0:
-            pts_ds, _, nrm_ds, int_ds = pre.voxel_downsample(pts_l, ps.times, ps.normals, cfg.mapping.down_sample_size,
-                                                             intensity=ps.intensity)  # mean per leaf voxel
+            pts_ds, _, nrm_ds, int_ds = pre.voxel_downsample(  # int_ds: the mean intensity per leaf voxel
+                pts_l, ps.times, ps.normals, cfg.mapping.down_sample_size, intensity=ps.intensity)
         else:
             pts_ds, nrm_ds, int_ds = pts_l, ps.normals, ps.intensity
         cov_rb = self._lidar_covariance(pts_ds, None, None)  # range + bearing, eq. (5) without the surface terms
