@@ -126,12 +126,14 @@ def plot_run(path: str, results: List[ScanResult], gt_path: Optional[str] = None
 
 
 _NO_POINTS = np.empty((0, 3), dtype=np.float32)
+_NO_INTENSITY = np.empty(0, dtype=np.float32)
 
 
 def _pose_only(r: ScanResult) -> ScanResult:
     """Drop the registered clouds of a result the runner only keeps for its outputs (poses, timings, flags):
     a full-resolution hdl32 scan is ~240 kB, 1.4 GB per 10 minutes of bag."""
     r.points_world = r.points_world_dense = _NO_POINTS
+    r.intensity_world = r.intensity_world_dense = _NO_INTENSITY
     return r
 
 

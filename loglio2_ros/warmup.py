@@ -58,7 +58,7 @@ def warm_back_half() -> None:
     point_covariance(pts, 0.04, 1e-3, plane_normals=normals, point_normals=normals, roughness_eta=0.005,
                      incident_scale=0.5, incident_max=0.005)
     preprocess.voxel_downsample(pts, times, normals, 0.4)
-    ieskf.point_to_plane_jacobian(eye, np.zeros(3), pts, normals)
+    ieskf.point_to_plane_jacobian(eye, pts, normals)
     state.boxplus(state.boxminus(ieskf.State()))
 
 

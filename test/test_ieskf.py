@@ -47,7 +47,7 @@ def _h(R, p, points_body, normals, centers):
 
 def _measure(points_body, normals, centers, sigma=0.02):
     def fn(x):
-        H = ieskf.point_to_plane_jacobian(x.R, x.p, points_body, normals)
+        H = ieskf.point_to_plane_jacobian(x.R, points_body, normals)
         z = -_h(x.R, x.p, points_body, normals, centers)
         return H, z, np.full(z.shape[0], 1.0 / sigma ** 2)
     return fn
@@ -67,7 +67,7 @@ def test_point_to_plane_jacobian_matches_finite_differences():
     n = rng.normal(size=(7, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     q = rng.normal(size=(7, 3))
-    H = ieskf.point_to_plane_jacobian(R, p, pb, n)
+    H = ieskf.point_to_plane_jacobian(R, pb, n)
     x = State(R, p)
 
     def h(dx6):

@@ -142,12 +142,11 @@ def _f64c(a, shape_tail, name):
     return a
 
 
-def point_to_plane_jacobian(R, p, points_body, normals) -> np.ndarray:
+def point_to_plane_jacobian(R, points_body, normals) -> np.ndarray:
     """H (m, 6) = d(n^T p_w)/d[delta_p, delta_theta] with p_w = R p_b + p and R <- R Exp(delta_theta).
 
-    Rows are [n^T, ([p_b]x R^T n)^T]. `p` does not enter H and is unused (it goes once its last caller outside
-    core/, loglio2_ros/warmup.py, stops passing it). Pair H with the residual z = -(n^T p_w - n^T q) of the
-    association (module docstring); the tests compute that residual independently.
+    Rows are [n^T, ([p_b]x R^T n)^T] (p does not enter H). Pair H with the residual z = -(n^T p_w - n^T q) of
+    the association (module docstring); the tests compute that residual independently.
     """
     R = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
     return _p2p_jacobian_nb(R, _f64c(points_body, (3,), "points_body"), _f64c(normals, (3,), "normals"))

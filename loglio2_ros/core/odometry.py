@@ -689,7 +689,7 @@ class Pipeline:
             # eq. (23): sigma^2 = J Sigma_nq J^T (the plane's share, from the association) + n^T R_wl Sigma_L R_wl^T n
             sigma2 = a.plane_var[idx] + np.einsum("ni,nij,nj->n", n_l, cov_l, n_l)
             sigma2 = np.maximum(sigma2, 1e-12)
-            H = ieskf.point_to_plane_jacobian(R, p, pts_b[idx], n_w)
+            H = ieskf.point_to_plane_jacobian(R, pts_b[idx], n_w)
             z = -a.residual[idx]
             if feat is None or len(self._features) == 0:
                 return H, z, 1.0 / sigma2
@@ -714,7 +714,7 @@ class Pipeline:
         # 3-sigma gate with the prior position uncertainty along the normal (a wrong plane, a moved object)
         gate = h * h <= 9.0 * (sigma2 + np.einsum("ij,jk,ik->i", n_w, P_prior[0:3, 0:3], n_w))
         i, n_w, h, sigma2 = i[gate], n_w[gate], h[gate], np.maximum(sigma2[gate], 1e-12)
-        return ieskf.point_to_plane_jacobian(state.R, state.p, pts_b[i], n_w), -h, sigma2
+        return ieskf.point_to_plane_jacobian(state.R, pts_b[i], n_w), -h, sigma2
 
     def _last_assoc_normals(self, pts_l: np.ndarray) -> Optional[np.ndarray]:
         n = self._assoc_normals
