@@ -244,6 +244,18 @@ def test_scan_stamped_in_the_future_dropped_without_reset(rec, events, baseline,
     assert_same_trajectory(baseline[1], results)
 
 
+def test_two_glitched_stamps_in_a_row_are_dropped_not_an_outage(rec, events, baseline):
+    """Two consecutive scans stamped 100 s ahead: both glitches (each far ahead of the last scan accepted), not an
+    IMU outage; the next good scan is no loop (no reset) and the run is the clean run bit for bit."""
+    scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
+    i = scan_idx[25]
+    bad = [("scan", _copy_scan(events[j][1], stamp=events[j][1].stamp + 100.0)) for j in (scan_idx[25], scan_idx[26])]
+    pipe, results = run_events(rec, _insert_after(events, [i, i], bad))
+    assert pipe.counters["resets"] == 0 and pipe.counters["imu_outages"] == 0
+    assert pipe.counters["scans_skipped_future_stamp"] == 2
+    assert_same_trajectory(baseline[1], results)
+
+
 # ------------------------------------------------------------------------------------------------ scan order
 def _scan_positions(events):
     return [i for i, e in enumerate(events) if e[0] == "scan"]
@@ -261,6 +273,25 @@ def test_scans_swapped_in_arrival_are_sorted_in_without_reset(rec, events, basel
     assert pipe.counters["resets"] == 0 and not warnings_matching(caplog, "resetting")
     assert pipe.counters["scans_reordered"] == 1 and pipe.counters["scans_dropped_out_of_order"] == 0
     assert len(warnings_matching(caplog, "out of order")) == 1
+    assert_same_trajectory(baseline[1], results)
+
+
+@pytest.mark.parametrize("case", ["newest_twice", "late_copy_of_a_buffered_scan"])
+def test_a_scan_received_twice_is_processed_once(rec, events, baseline, caplog, case):
+    """A second copy of a scan (a re-sent message) is dropped and counted, whether it repeats the newest scan or a
+    late scan still waiting in the buffer; its points would otherwise enter the update and the map twice. The run
+    is the clean run bit for bit."""
+    idx = _scan_positions(events)
+    ev = list(events)
+    if case == "newest_twice":
+        ev.insert(idx[20] + 1, events[idx[20]])
+    else:  # 21 arrives right after 20, then 20 once more (late), while both still wait for their IMU
+        del ev[idx[21]]
+        ev[idx[20] + 1:idx[20] + 1] = [events[idx[21]], events[idx[20]]]
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        pipe, results = run_events(rec, ev)
+    assert pipe.counters["scans_dropped_duplicate"] == 1 and pipe.counters["resets"] == 0
+    assert len(warnings_matching(caplog, "received twice")) == 1
     assert_same_trajectory(baseline[1], results)
 
 

@@ -224,6 +224,49 @@ def test_static_identical_scans_do_not_drift():
     assert np.abs(p - p[0]).max() < 0.05
 
 
+def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
+    """The hysteresis hold outlives a scan without an update (no effective points): the next update still sees
+    the axis the last real update found weak; a real update replaces it as before."""
+    from loglio2_ros.core import odometry
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.sim import generate
+
+    rec = generate("tunnel", seed=0, duration=3.0, lidar="hdl32", n_cols=900)
+    params = dict(rec.params)
+    params["preprocess.Horizon_SCAN"] = 900
+    pipe = odometry.Pipeline(Config.from_flat(params))
+    events = sorted([(float(t), 0, j) for j, t in enumerate(rec.imu.t)]
+                    + [(s.stamp + float(s.time.max()), 1, k) for k, s in enumerate(rec.scans)])
+    real_update = ieskf.iterated_update
+    seen_holds, mode = [], {"skip": False}
+
+    def update(*args, **kwargs):
+        seen_holds.append(np.array(kwargs.get("hold_axes")))
+        state, P, info = real_update(*args, **kwargs)
+        if mode["skip"]:
+            return args[0], args[1], {**info, "skipped": True, "weak_axes": np.zeros((0, 3))}
+        return state, P, info
+
+    monkeypatch.setattr(odometry.ieskf, "iterated_update", update)
+    n_scans = 0
+    for _, kind, j in events:
+        if kind == 0:
+            pipe.add_imu(rec.imu.t[j], rec.imu.gyro[j], rec.imu.acc[j])
+            continue
+        before = len(seen_holds)
+        pipe.add_scan(rec.scans[j])
+        if len(seen_holds) > before:
+            n_scans += 1
+            if mode["skip"]:
+                break
+            if pipe._weak_axes.shape[0] and n_scans > 5:
+                held = pipe._weak_axes.copy()
+                mode["skip"] = True  # the next update reports skipped
+    assert mode["skip"], "the tunnel never reported a weak axis"
+    np.testing.assert_array_equal(pipe._weak_axes, held)  # kept through the skipped update
+    assert abs(abs(held[0, 0]) - 1.0) < 0.05  # the tunnel axis (x)
+
+
 def test_tunnel_20s_stays_on_the_axis():
     """20 s in the simulated tunnel (seed 3, unseen by the tuning; hdl32): the axis is pinned by the end faces
     of the wall cabinets (rows aligned with the weak axis) and the initial rest (zero-velocity updates).

@@ -49,7 +49,9 @@ ALIGNED_FREE_RATIO = 1e-7
 # stays weak until its (lever-arm normalised) information exceeds this many times the ratio that made it weak.
 # Measured, simulated 60 s hdl32 tunnel seed 0 in pvlio mode: the along-axis ratio sat just above the threshold
 # 0.003 (0.0032-0.0038) for the first 2 s of driving, the axis was released, the plain update dragged it 0.3 m with
-# a shrinking P, and the end faces' rows were gated out from then on (ATE 25.5 m; loglio2's ratio there: 0.0018)
+# a shrinking P, and the end faces' rows were gated out from then on (ATE 25.5 m; loglio2's ratio there: 0.0018).
+# An axis whose information stays between 1x and 3x the ratio is held for as long as that lasts (by design: its P
+# grows under the freeze until the geometry constrains it); the pipeline keeps the hold through skipped updates.
 WEAK_HOLD_FACTOR = 3.0
 P_SL = slice(0, 3)
 THETA_SL = slice(3, 6)

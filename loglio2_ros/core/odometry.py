@@ -53,8 +53,8 @@ STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_
                      "scans_failed", "scans_dropped_reset", "imu_dropped_nan", "imu_dropped_out_of_order",
                      "imu_dropped_saturated", "imu_gaps", "resets", "divergence_resets", "degenerate_scans",
                      "no_effective_points", "bag_messages_skipped", "zero_velocity_updates", "axis_feature_rows",
-                     "axis_feature_points", "scans_dropped_out_of_order", "scans_reordered", "imu_outages",
-                     "scans_imu_outage")
+                     "axis_feature_points", "scans_dropped_out_of_order", "scans_dropped_duplicate",
+                     "scans_reordered", "imu_outages", "scans_imu_outage")
 
 
 ZUPT_SIGMA = 0.01  # m/s, zero-velocity pseudo-measurement at the initial rest
@@ -277,7 +277,7 @@ class Pipeline:
             self._warn_once("imu_nan", "IMU sample with NaN/inf dropped (counted in imu_dropped_nan)")
             return
         if t <= self._last_imu_t:
-            if t < self._last_imu_t - 1.0:
+            if t < self._last_imu_t - SCAN_REORDER_TOLERANCE:
                 self.reset(f"IMU stamp jumped backwards by {self._last_imu_t - t:.3f} s")
             else:
                 self.counters["imu_dropped_out_of_order"] += 1
@@ -312,12 +312,14 @@ class Pipeline:
 
         Stamps, in this order:
         - not finite: dropped (scans_skipped_bad_stamp, one warning).
+        - within 1 ms of a scan buffered or just received: a second copy, dropped (scans_dropped_duplicate): its
+          points would enter the update and the map twice.
         - older than the newest scan by more than SCAN_REORDER_TOLERANCE: a looped bag, `reset`.
         - older than the newest scan by less (a late scan, e.g. best-effort QoS): sorted into the buffer when it
           ends after the last scan taken out of it (scans_reordered), else dropped (scans_dropped_out_of_order);
           one warning each, then counted.
-        - more than `odometry.imu_wait` + 2 scan periods ahead of the newest IMU sample: a single scan that far
-          ahead of the previous one too is a glitched stamp, dropped (scans_skipped_future_stamp); scans that keep
+        - more than `odometry.imu_wait` + 2 scan periods ahead of the newest IMU sample: a scan that far ahead of
+          the last scan accepted too is a glitched stamp, dropped (scans_skipped_future_stamp); scans that keep
           their normal spacing mean the IMU has gone quiet: an IMU outage (imu_outages, one warning at its start,
           one when the IMU is back). Outage scans (scans_imu_outage) are buffered as usual and, after waiting
           `odometry.imu_wait` for IMU, processed without it (also counted in scans_imu_late): the propagation
@@ -336,11 +338,16 @@ class Pipeline:
             self.reset(f"LiDAR stamp jumped backwards by {back:.3f} s (looped bag?)")
         elif back > 1e-3:
             return self._add_late_scan(scan, stamp, back)
+        elif back >= -1e-3:  # the newest scan again
+            return self._drop_duplicate(stamp)
         horizon = self._imu_horizon()
         if np.isfinite(self._last_imu_t) and stamp > self._last_imu_t + horizon:
-            # spaced like the scans before it (or like the last scan dropped here): the IMU is quiet, not the stamp
-            prev = self._last_scan_stamp if self._future_stamp is None else max(self._last_scan_stamp,
-                                                                                self._future_stamp)
+            # spaced like the scans accepted before it: the IMU is quiet, not the stamp. Only before any scan was
+            # accepted (an IMU lagging from the start) the last scan dropped here stands in for them; two glitched
+            # stamps in a row must not pass as an outage (the next good scan would look like a loop).
+            prev = self._last_scan_stamp
+            if not np.isfinite(prev) and self._future_stamp is not None:
+                prev = self._future_stamp
             if not (stamp - prev <= horizon):
                 # ahead of the live IMU clock and of the scans: a glitched stamp. Queuing it would push the scans
                 # before it out without IMU and make the next good scan look like a loop (a reset).
@@ -369,8 +376,17 @@ class Pipeline:
         """How far (s) a scan may be ahead of the newest IMU sample before it is a glitch or an IMU outage."""
         return self.cfg.odometry.imu_wait + 2.0 / self.cfg.preprocess.scan_rate
 
+    def _drop_duplicate(self, stamp: float) -> List[ScanResult]:
+        """A second copy of a scan (stamp within 1 ms of one buffered or processed): its points would count twice."""
+        self.counters["scans_dropped_duplicate"] += 1
+        self._warn_once("scan_dup", "scan stamped %.6f received twice: the copy is dropped (counted in "
+                                    "scans_dropped_duplicate)", stamp)
+        return []
+
     def _add_late_scan(self, scan: Scan, stamp: float, back: float) -> List[ScanResult]:
         """A scan older than the newest buffered one by less than SCAN_REORDER_TOLERANCE (see `add_scan`)."""
+        if any(abs(s.stamp - stamp) <= 1e-3 for s in self._scans):
+            return self._drop_duplicate(stamp)
         end_guess = stamp + self._scan_span(scan)
         t_last = self._t_last if self._t_last is not None else -np.inf
         if stamp <= self._last_taken_stamp + 1e-3 or end_guess <= t_last:
@@ -567,7 +583,8 @@ class Pipeline:
                 self._features.add((feat[0] @ self.R_LI.T + self.t_LI) @ state.R.T + state.p, feat[1] @ R_wl.T,
                                    state.p, cfg.mapping.det_range)
                 self.counters["axis_feature_points"] += int(feat[0].shape[0])
-        self._weak_axes = np.asarray(info.get("weak_axes", np.zeros((0, 3)))).reshape(-1, 3)
+        if not info.get("skipped", False):  # a scan without an update keeps the hold (hysteresis) of the last one
+            self._weak_axes = np.asarray(info.get("weak_axes", np.zeros((0, 3)))).reshape(-1, 3)
         timings["map_update"] = (time.perf_counter() - t4) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         for k, v in timings.items():
