@@ -245,14 +245,14 @@ def test_state_boxplus_boxminus_roundtrip():
 
 def test_state_plausibility_guard():
     ok = State()
-    assert ieskf.state_is_plausible(ok)
-    bad = [State(v=[60.0, 0, 0]), State(ba=[0, 2.5, 0]), State(bg=[0, 0, 0.6]), State(p=[np.nan, 0, 0]),
-           State(g=[0, 0, -5.0])]
-    for s in bad:
-        assert not ieskf.state_is_plausible(s)
-        assert isinstance(ieskf.implausibility(s), str)
-    assert ieskf.state_is_plausible(State(v=[60.0, 0, 0]), max_velocity=100.0)
-    assert not ieskf.state_is_plausible(ok, P=np.full((18, 18), np.nan))
+    assert ieskf.implausibility(ok) is None
+    bad = [(State(v=[60.0, 0, 0]), "|v|"), (State(ba=[0, 2.5, 0]), "|b_a|"), (State(bg=[0, 0, 0.6]), "|b_g|"),
+           (State(p=[np.nan, 0, 0]), "finite"), (State(g=[0, 0, -5.0]), "|g|")]
+    for s, what in bad:
+        why = ieskf.implausibility(s)
+        assert isinstance(why, str) and what in why, why
+    assert ieskf.implausibility(State(v=[60.0, 0, 0]), max_velocity=100.0) is None
+    assert "covariance" in ieskf.implausibility(ok, P=np.full((18, 18), np.nan))
 
 
 def test_weak_biased_direction_is_suppressed():

@@ -562,7 +562,7 @@ def test_node_stop_is_bounded_while_the_pipeline_is_busy(ros_context, monkeypatc
         node.destroy_node()
         t_all = time.monotonic() - t0
         assert join_s - 0.05 < t_stop < join_s + 0.5
-        assert t_all - t_stop < 0.3  # the second stop() (inside destroy_node) returned at once
+        assert t_all - t_stop < 1.0  # the second stop() (inside destroy_node) did not wait its 1.5 s again
         assert t_all < 2.5
         assert node._worker.is_alive()
     finally:

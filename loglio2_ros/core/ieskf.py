@@ -495,14 +495,6 @@ def implausibility(state: State, max_velocity: float = 50.0, max_acc_bias: float
     return None
 
 
-def state_is_plausible(state: State, max_velocity: float = 50.0, max_acc_bias: float = 2.0,
-                       max_gyro_bias: float = 0.5, gravity_tolerance: float = 1.0, P=None) -> bool:
-    """Divergence guard: finite, |v| <= max_velocity (m/s), |b_a| <= max_acc_bias (m/s^2),
-    |b_g| <= max_gyro_bias (rad/s), | |g| - 9.81 | <= gravity_tolerance, P finite when given.
-    `implausibility` gives the reason for the log line."""
-    return implausibility(state, max_velocity, max_acc_bias, max_gyro_bias, gravity_tolerance, P) is None
-
-
 # ---------------------------------------------------------------------------------------------------------
 
 def zero_velocity_update(state: State, P: np.ndarray, sigma_v: float):

@@ -262,7 +262,8 @@ def pointcloud2_to_scan(
 
     stamp = header stamp + time_offset, moved to the earliest point when the driver's times are
     negative (end-stamped clouds). `lidar_type`: auto | velodyne | ouster | hesai | livox |
-    generic (or their codes `config.LIDAR_TYPE_CODES`: the reference's 1 livox, 2 velodyne, 3 ouster) selects which field
+    generic (or their codes `config.LIDAR_TYPE_CODES`: the reference's 1 livox, 2 velodyne, 3 ouster; 4 hesai,
+    5 generic, 0 auto) selects which field
     is the time. `time_unit`: auto (detect from the spread) or s | ms | us | ns to force it.
     """
     view = structured_view(msg)

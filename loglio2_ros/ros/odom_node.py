@@ -48,7 +48,7 @@ OUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Rel
 IMU_BUFFER_MAX = 100_000  # samples waiting for the worker (~8 min at 200 Hz); beyond that the oldest go
 ERROR_LOG_PERIOD_S = 5.0
 STOP_TIMEOUT_S = 1.5  # how long stop() waits for the scan in progress (main() uses MAIN_STOP_TIMEOUT_S)
-MAIN_STOP_TIMEOUT_S = 1.0  # SIGINT/SIGTERM: join the worker this long; the whole exit stays within 2 s
+MAIN_STOP_TIMEOUT_S = 0.5  # SIGINT/SIGTERM: join the worker this long (a scan takes ~25 ms); exit within 2 s
 PUBLISH_WAIT_S = 0.5  # destroy_node() waits this long for a publication in progress
 MARKER_COUNTERS = ("markers_added", "markers_deleted", "planes_skipped_invalid")  # PlaneMarkers.counters
 
@@ -140,8 +140,8 @@ class OdomNode(Node):
     `keep_results=True` keeps every ScanResult (points stripped) in `self.results` for a run summary.
     Counters (`self.counters`): clouds_received, cloud_errors, scans_dropped_queue, imu_received, imu_errors,
     imu_dropped_buffer, processing_errors, publish_errors, scans_consumed, results_published, planes_published,
-    results_discarded_stopped (computed after destroy_node, not published), and the plane-marker counters
-    markers_added, markers_deleted, planes_skipped_invalid (always present).
+    results_discarded_stopped (computed after destroy_node began, not published), and the plane-marker counters
+    markers_added, markers_deleted, planes_skipped_invalid (these four always present).
     """
 
     def __init__(self, *, context=None, cli_args: Optional[Sequence[str]] = None,
@@ -160,7 +160,7 @@ class OdomNode(Node):
         self.pipeline = Pipeline(cfg)
         self.keep_results = keep_results
         self.results: List[Any] = []
-        self.counters: Dict[str, int] = collections.Counter()
+        self.counters: Dict[str, int] = collections.Counter({"results_discarded_stopped": 0})
         self._lock = threading.Condition()
         self._scans: collections.deque = collections.deque()
         self._imu: collections.deque = collections.deque()
@@ -329,6 +329,9 @@ class OdomNode(Node):
             if self.pub_planes is not None:
                 self._try(self.pub_planes.publish, self.plane_markers.clear(results[0].stamp if results else 0.0))
         for res in results:
+            if self._destroyed:  # destroy_node gave up waiting for this publication (see PUBLISH_WAIT_S)
+                self._count("results_discarded_stopped")
+                continue
             self._try(self._publish_result, res)
         if results and self.pub_planes is not None:
             self._try(self._publish_planes, results[-1].stamp)
@@ -434,6 +437,9 @@ class OdomNode(Node):
         self.stop()
         # no publication in progress or starting from here on (a worker still busy finds _destroyed set)
         locked = self._pub_lock.acquire(timeout=PUBLISH_WAIT_S)
+        if not locked:
+            self.get_logger().warning(f"a publication still runs after {PUBLISH_WAIT_S} s: destroying the node "
+                                      "anyway (its remaining results are discarded and counted)")
         try:
             self._destroyed = True
         finally:
