@@ -15,6 +15,7 @@
       blind: 0.5
       max_range: 200.0
       point_filter_num: 4
+      timestamp_unit: -1  # -1 detect the per-point time unit; 0 s, 1 ms, 2 us, 3 ns force it
     mapping:
       down_sample_size: 0.4
       max_iteration: 3

@@ -146,7 +146,8 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
     with open_bag(bag) as reader:
         duration = reader.duration_s
         records = reader.records(cfg.common.lid_topic, cfg.common.imu_topic,
-                                 time_offset=cfg.common.lidar_time_offset, lidar_type=cfg.preprocess.lidar_type)
+                                 time_offset=cfg.common.lidar_time_offset, lidar_type=cfg.preprocess.lidar_type,
+                                 time_unit=cfg.time_unit)
         bar = None
         if progress:
             from tqdm import tqdm

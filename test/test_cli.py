@@ -213,6 +213,18 @@ def replayed(sim_dir):
     return rc, est, json.loads(js.read_text())
 
 
+def test_forced_time_unit_that_the_data_contradict_is_warned_once(sim_dir, caplog, capsys):
+    """The simulated driver writes per-point times in seconds; preprocess.timestamp_unit = 2 (us, the reference
+    m2dgr.yaml's value) is obeyed (the offsets shrink 1e6-fold: no undistortion) and said once."""
+    import logging
+    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+        rc, _, _ = run(["replay", sim_dir / "bag", "--offline", "--no-progress", "--params", sim_dir / "params.yaml",
+                        "--set", "preprocess.timestamp_unit=2"], capsys)
+    assert rc == 0
+    lines = [r.getMessage() for r in caplog.records if "timestamp_unit forces" in r.getMessage()]
+    assert len(lines) == 1 and "'us'" in lines[0] and "looks like 's'" in lines[0]
+
+
 def test_sim_writes_bag_groundtruth_params(sim_dir):
     assert (sim_dir / "bag" / "metadata.yaml").is_file()
     gt = np.loadtxt(sim_dir / "groundtruth.tum")

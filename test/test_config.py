@@ -150,8 +150,10 @@ def test_reference_m2dgr_yaml_loads_and_names_what_it_does_not_use(tmp_path, cap
     assert c.cov_scale.roughness_cov_scale == 0.005 and c.cov_scale.incident_cov_scale == 0.5
     assert c.noise_model.acc_cov == pytest.approx(3.7686306102624571e-02, rel=0, abs=0)
     assert c.mapping.extrinsic_T == [0.27255, -0.00053, 0.17954]
+    assert c.preprocess.timestamp_unit == 2 and c.time_unit == "us"  # the reference's code: forced to us
+    assert Config().time_unit == "auto"
     unused = sorted(r.getMessage().split("'")[1] for r in caplog.records if "is not used" in r.getMessage())
-    assert unused == sorted(["preprocess.timestamp_unit", "mapping.max_cov_points_size", "mapping.fov_degree",
+    assert unused == sorted(["mapping.max_cov_points_size", "mapping.fov_degree",
                              "mapping.extrinsic_est_en", "publish.scan_bodyframe_pub_en", "pcd_save.pcd_save_en",
                              "pcd_save.interval", "log.enable", "normal.project_name", "normal.compute_table",
                              "normal.ring_table_dir", "cov_scale.visual_ray_scale", "cov_scale.visual_tan_scale",

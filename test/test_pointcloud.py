@@ -244,9 +244,14 @@ def test_scan_offsets_in_every_unit(unit, per_s):
     s = pc.pointcloud2_to_scan(msg)
     assert s.time_unit == unit
     np.testing.assert_allclose(s.time, t, atol=1e-12)
-    # forcing a unit overrides detection
+    assert "time_unit_detected" not in s.meta
+    # forcing a unit overrides detection; the meta says what the spread looked like
     s2 = pc.pointcloud2_to_scan(msg, time_unit="s")
     np.testing.assert_allclose(s2.time, t * per_s)
+    assert s2.time_unit == "s" and s2.meta["time_unit_detected"] == unit
+    s3 = pc.pointcloud2_to_scan(msg, time_unit=unit)  # forced to what it is: no disagreement
+    np.testing.assert_allclose(s3.time, t, atol=1e-12)
+    assert "time_unit_detected" not in s3.meta
 
 
 def _time_msg(values, stamp=STAMP, dt=8):

@@ -22,6 +22,8 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 # integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
+# preprocess.timestamp_unit: the reference's codes (preprocess.h SEC, MS, US, NS) and -1 = detect from the spread
+TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +31,6 @@ log = logging.getLogger(__name__)
 # implementation has no use for: accepted with one warning each (why), so a reference file loads as it is.
 # A group name ending in "." covers the whole group.
 REFERENCE_KEYS_UNUSED = {
-    "preprocess.timestamp_unit": "the unit of the per-point time field is detected from its spread",
     "preprocess.feature_extract_enable": "no feature extraction (Ring-FALS normals instead)",
     "mapping.max_cov_points_size": "plane covariance updates stop at mapping.max_points_size (n_max)",
     "mapping.fov_degree": "unused by the voxel-map reference too",
@@ -134,6 +135,10 @@ class Preprocess:
     blind: float = field(default=2.0, metadata=_meta("minimum range in metres", _non_negative))
     max_range: float = field(default=200.0, metadata=_meta("maximum range in metres", _positive))
     point_filter_num: int = field(default=4, metadata=_meta("keep every n-th point", _range(1, 1000)))
+    timestamp_unit: int = field(default=-1, metadata=_meta(
+        "unit of the per-point time field: -1 detect it from the spread of the values (default); 0 s, 1 ms, 2 us, "
+        "3 ns force it (the reference's codes; a forced unit the values contradict is warned about once)",
+        _range(-1, 3)))
 
 
 @dataclass
@@ -285,6 +290,11 @@ class Config:
     @property
     def sigma_omega_rad(self) -> float:
         return math.radians(self.noise_model.angle_cov)
+
+    @property
+    def time_unit(self) -> str:
+        """preprocess.timestamp_unit as `pointcloud2_to_scan`'s time_unit: auto | s | ms | us | ns."""
+        return TIME_UNIT_CODES[self.preprocess.timestamp_unit]
 
     @property
     def extrinsic(self) -> Tuple[np.ndarray, np.ndarray]:

@@ -473,6 +473,10 @@ class Pipeline:
             self._warn_once("rings", "cloud has no ring field: rings derived from elevation angles")
         if not ps.has_time and cfg.odometry.undistort:
             self._warn_once("notime", "cloud has no per-point time field: no undistortion")
+        if scan.meta.get("time_unit_detected"):
+            self._warn_once("time_unit", "preprocess.timestamp_unit forces the per-point times to '%s', but their "
+                                         "spread looks like '%s' (set -1 to detect the unit)",
+                            scan.meta.get("time_field_unit"), scan.meta["time_unit_detected"])
         scan_start = float(scan.stamp) + float(ps.counters.get("stamp_shift", 0.0))
         scan_end = scan_start + float(ps.scan_duration)
         timings["preprocess"] = (time.perf_counter() - t0) * 1e3

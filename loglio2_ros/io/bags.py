@@ -561,7 +561,8 @@ class BagReader:
         return ts.deserialize_cdr(raw, msgtype)
 
     def records(
-        self, lidar_topic: str, imu_topic: str, time_offset: float = 0.0, lidar_type: Any = "auto"
+        self, lidar_topic: str, imu_topic: str, time_offset: float = 0.0, lidar_type: Any = "auto",
+        time_unit: str = "auto"
     ) -> Iterator[tuple]:
         """("scan", Scan) and ("imu", (t, gyro(3,), acc(3,))) in bag time order.
 
@@ -578,7 +579,8 @@ class BagReader:
             try:
                 msg = self._deserialize(raw, msgtype, ros1)
                 if topic == lidar_topic:
-                    rec = ("scan", pointcloud2_to_scan(msg, time_offset=time_offset, lidar_type=lidar_type))
+                    rec = ("scan", pointcloud2_to_scan(msg, time_offset=time_offset, lidar_type=lidar_type,
+                                                           time_unit=time_unit))
                 else:
                     st = msg.header.stamp
                     av, la = msg.angular_velocity, msg.linear_acceleration

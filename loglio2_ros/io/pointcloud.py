@@ -223,13 +223,14 @@ def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
         return None, 0.0, "none", {"time_invalid": int(vals.size)}
     fv = vals if finite.all() else vals[finite]
     vmin, vmax = float(fv.min()), float(fv.max())
-    if forced_unit is None:
-        scale, unit = detect_time_unit(fv)
-    else:
-        scale = dict(_UNITS)[forced_unit]
-        unit = forced_unit
-    spread = vmax - vmin
+    scale, unit = detect_time_unit(fv)
     meta = {"time_field_unit": unit}
+    if forced_unit is not None:
+        if forced_unit != unit:
+            meta["time_unit_detected"] = unit  # what the spread says, against the forced unit
+        scale = dict(_UNITS)[forced_unit]
+        unit = meta["time_field_unit"] = forced_unit
+    spread = vmax - vmin
     # "absolute" = a stamp (epoch s/ns, ...) rather than an offset: much larger than the spread
     absolute = vmin * scale > 1.0 and abs(vmin) > 1e3 * spread
     if absolute:

@@ -221,7 +221,7 @@ class OdomNode(Node):
             from loglio2_ros.io.pointcloud import pointcloud2_to_scan
 
             scan = pointcloud2_to_scan(msg, time_offset=self.config.common.lidar_time_offset,
-                                       lidar_type=self.config.preprocess.lidar_type)
+                                       lidar_type=self.config.preprocess.lidar_type, time_unit=self.config.time_unit)
         except Exception as e:  # noqa: BLE001 - bad input must never kill the node
             self._count("cloud_errors")
             self.get_logger().warning(f"PointCloud2 rejected ({type(e).__name__}: {e}); "
