@@ -252,6 +252,10 @@ def test_scan_offsets_in_every_unit(unit, per_s):
     s3 = pc.pointcloud2_to_scan(msg, time_unit=unit)  # forced to what it is: no disagreement
     np.testing.assert_allclose(s3.time, t, atol=1e-12)
     assert "time_unit_detected" not in s3.meta
+    # values that say nothing about their unit (all equal; or a handful of points) contradict no forced unit
+    for n_pts, tt in ((500, np.zeros(500)), (20, t[:20] * per_s)):
+        m = packed_msg({"x": pts[:n_pts, 0], "y": pts[:n_pts, 1], "z": pts[:n_pts, 2], "time": tt}, fields, 24)
+        assert "time_unit_detected" not in pc.pointcloud2_to_scan(m, time_unit="ns" if unit != "ns" else "s").meta
 
 
 def _time_msg(values, stamp=STAMP, dt=8):

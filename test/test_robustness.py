@@ -256,6 +256,26 @@ def test_two_glitched_stamps_in_a_row_are_dropped_not_an_outage(rec, events, bas
     assert_same_trajectory(baseline[1], results)
 
 
+def test_imu_outage_with_a_lidar_gap_is_still_an_outage(rec, events, baseline):
+    """The IMU goes quiet at 2 s and the LiDAR has a 0.8 s gap (longer than the glitch horizon) at the same time:
+    the first scans after the gap are far ahead of the IMU and of the last scan accepted, but they keep the scan
+    spacing among themselves, so the FUTURE_RUN_OUTAGE-th of them declares the outage instead of every later scan
+    being dropped as a glitch (what happened when only the last accepted scan counted). With neither IMU nor LiDAR
+    for 1 s while driving the pose then drifts (measured ATE 1.13 m, against 0.017 m for the outage alone): the
+    bound only asks that it stays finite and bounded, the counters are the point."""
+    from loglio2_ros.core.odometry import FUTURE_RUN_OUTAGE
+    t0, t1 = OUTAGE
+    ev = [e for e in events if not (e[0] == "imu" and t0 < e[1] < t1)
+          and not (e[0] == "scan" and 2.0 < e[1].stamp < 2.8)]
+    n_gap = sum(1 for s in rec.scans if 2.0 < s.stamp < 2.8)
+    pipe, results = run_events(rec, ev)
+    assert pipe.counters["imu_outages"] == 1 and pipe.counters["resets"] == 0
+    assert pipe.counters["scans_skipped_future_stamp"] == FUTURE_RUN_OUTAGE - 1
+    assert len(results) == len(baseline[1]) - n_gap - (FUTURE_RUN_OUTAGE - 1)
+    assert_finite(results)
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 2.0
+
+
 # ------------------------------------------------------------------------------------------------ scan order
 def _scan_positions(events):
     return [i for i, e in enumerate(events) if e[0] == "scan"]

@@ -264,6 +264,7 @@ def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
                 mode["skip"] = True  # the next update reports skipped
     assert mode["skip"], "the tunnel never reported a weak axis"
     np.testing.assert_array_equal(pipe._weak_axes, held)  # kept through the skipped update
+    np.testing.assert_array_equal(seen_holds[-1], held)  # and it was the hold the skipped update was given
     assert abs(abs(held[0, 0]) - 1.0) < 0.05  # the tunnel axis (x)
 
 

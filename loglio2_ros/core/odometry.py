@@ -75,6 +75,9 @@ FEATURE_MAX_CANDIDATES = 400
 # loop: sorted into the buffer when its predecessors are not processed yet, else dropped and counted. A larger
 # backwards step is a looped bag (reset). The IMU has the same tolerance (`add_imu`).
 SCAN_REORDER_TOLERANCE = 1.0
+# scans ahead of the IMU by more than the horizon and of the last scan accepted: the first two of a run spaced like
+# scans are taken for glitched stamps, the third makes it an IMU outage (after a LiDAR gap, or a clock step forward)
+FUTURE_RUN_OUTAGE = 3
 STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
 
 
@@ -219,6 +222,7 @@ class Pipeline:
         self._last_scan_stamp = -np.inf  # newest scan stamp buffered
         self._last_taken_stamp = -np.inf  # newest scan stamp taken out of the buffer (processed or consumed)
         self._future_stamp = None  # stamp of the last scan dropped as ahead of the IMU (see `add_scan`)
+        self._future_run = 0  # consecutive such drops spaced like scans
         self._outage_since = None  # newest IMU stamp when an IMU outage was declared (None: no outage)
         self._outage_scans = 0  # scans of the current outage
         self._outage_until = -np.inf  # stamp of the first IMU sample after the last outage
@@ -312,18 +316,20 @@ class Pipeline:
 
         Stamps, in this order:
         - not finite: dropped (scans_skipped_bad_stamp, one warning).
-        - within 1 ms of a scan buffered or just received: a second copy, dropped (scans_dropped_duplicate): its
-          points would enter the update and the map twice.
         - older than the newest scan by more than SCAN_REORDER_TOLERANCE: a looped bag, `reset`.
-        - older than the newest scan by less (a late scan, e.g. best-effort QoS): sorted into the buffer when it
-          ends after the last scan taken out of it (scans_reordered), else dropped (scans_dropped_out_of_order);
-          one warning each, then counted.
+        - older than the newest scan by less (a late scan, e.g. best-effort QoS): a copy of a scan still buffered is
+          dropped (scans_dropped_duplicate); else sorted into the buffer when it ends after the last scan taken out
+          of it (scans_reordered), else dropped (scans_dropped_out_of_order); one warning each, then counted.
+        - within 1 ms of the newest scan: a second copy, dropped (scans_dropped_duplicate): its points would enter
+          the update and the map twice. (A driver whose header stamp never changes gets only its first scan in.)
         - more than `odometry.imu_wait` + 2 scan periods ahead of the newest IMU sample: a scan that far ahead of
-          the last scan accepted too is a glitched stamp, dropped (scans_skipped_future_stamp); scans that keep
-          their normal spacing mean the IMU has gone quiet: an IMU outage (imu_outages, one warning at its start,
-          one when the IMU is back). Outage scans (scans_imu_outage) are buffered as usual and, after waiting
-          `odometry.imu_wait` for IMU, processed without it (also counted in scans_imu_late): the propagation
-          holds the last IMU sample with the process noise inflated (`imu.propagate` gap handling), and the LiDAR
+          the last scan accepted too is a glitched stamp, dropped (scans_skipped_future_stamp), unless it is the
+          FUTURE_RUN_OUTAGE-th of a run of such scans spaced like scans (a LiDAR gap during an IMU outage, a
+          clock step). Scans that keep their normal spacing mean the IMU has gone quiet: an IMU outage
+          (imu_outages, one warning at its start, one when the IMU is back). Outage scans (scans_imu_outage) are
+          buffered as usual and, after waiting `odometry.imu_wait` for IMU, processed without it (also counted in
+          scans_imu_late): the propagation holds the last IMU sample with the process noise inflated
+          (`imu.propagate` gap handling), and the LiDAR
           update corrects the pose scan by scan. The IMU-gap warning is not repeated for each of them.
         """
         self.scans_received += 1
@@ -346,9 +352,12 @@ class Pipeline:
             # accepted (an IMU lagging from the start) the last scan dropped here stands in for them; two glitched
             # stamps in a row must not pass as an outage (the next good scan would look like a loop).
             prev = self._last_scan_stamp
-            if not np.isfinite(prev) and self._future_stamp is not None:
-                prev = self._future_stamp
+            if self._future_stamp is not None and (not np.isfinite(prev)
+                                                   or self._future_run >= FUTURE_RUN_OUTAGE - 1):
+                prev = max(prev, self._future_stamp)
             if not (stamp - prev <= horizon):
+                spaced = self._future_stamp is not None and 0.0 < stamp - self._future_stamp <= horizon
+                self._future_run = self._future_run + 1 if spaced else 1
                 # ahead of the live IMU clock and of the scans: a glitched stamp. Queuing it would push the scans
                 # before it out without IMU and make the next good scan look like a loop (a reset).
                 self._future_stamp = stamp
@@ -368,6 +377,7 @@ class Pipeline:
             self._outage_scans += 1
             self.counters["scans_imu_outage"] += 1
         self._future_stamp = None
+        self._future_run = 0
         self._last_scan_stamp = stamp
         self._scans.append(scan)
         return self._take_ready() + self._drain(final=False)
@@ -377,7 +387,7 @@ class Pipeline:
         return self.cfg.odometry.imu_wait + 2.0 / self.cfg.preprocess.scan_rate
 
     def _drop_duplicate(self, stamp: float) -> List[ScanResult]:
-        """A second copy of a scan (stamp within 1 ms of one buffered or processed): its points would count twice."""
+        """A second copy of a scan (stamp within 1 ms of the newest or of one buffered): its points would count twice."""
         self.counters["scans_dropped_duplicate"] += 1
         self._warn_once("scan_dup", "scan stamped %.6f received twice: the copy is dropped (counted in "
                                     "scans_dropped_duplicate)", stamp)

@@ -226,7 +226,7 @@ def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
     scale, unit = detect_time_unit(fv)
     meta = {"time_field_unit": unit}
     if forced_unit is not None:
-        if forced_unit != unit:
+        if forced_unit != unit and fv.size >= 100 and vmax > vmin:  # a sweep's spread to judge it by
             meta["time_unit_detected"] = unit  # what the spread says, against the forced unit
         scale = dict(_UNITS)[forced_unit]
         unit = meta["time_field_unit"] = forced_unit

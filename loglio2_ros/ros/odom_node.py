@@ -333,7 +333,7 @@ class OdomNode(Node):
                 self._count("results_discarded_stopped")
                 continue
             self._try(self._publish_result, res)
-        if results and self.pub_planes is not None:
+        if results and self.pub_planes is not None and not self._destroyed:
             self._try(self._publish_planes, results[-1].stamp)
 
     def _try(self, fn, *args) -> None:
