@@ -535,27 +535,33 @@ def _queue_scan(node):
         node._lock.notify_all()
 
 
+def _node_inside_a_scan(ros_context, monkeypatch, work):
+    """An OdomNode whose worker is inside a pipeline call that runs `work()` and then yields one result."""
+    from loglio2_ros.ros.odom_node import OdomNode
+
+    node = OdomNode(context=ros_context[0])
+    entered = threading.Event()
+
+    def add_scan(scan):
+        entered.set()
+        work()
+        return [_Res(0.3, v=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=np.eye(6))]
+
+    monkeypatch.setattr(node.pipeline, "add_scan", add_scan)
+    _queue_scan(node)
+    assert entered.wait(10.0)
+    return node
+
+
 def test_node_stop_is_bounded_while_the_pipeline_is_busy(ros_context, monkeypatch):
     """A scan far longer than the join (a cold numba cache: 20-40 s): stop() waits once, destroy_node()
     does not wait again, and what the worker computes afterwards is discarded, not published."""
     import inspect
 
-    from loglio2_ros.ros.odom_node import OdomNode
-
-    ctx, _ = ros_context
-    node = OdomNode(context=ctx)
+    release = threading.Event()
+    node = _node_inside_a_scan(ros_context, monkeypatch, lambda: release.wait(30.0))
     join_s = inspect.signature(node.stop).parameters["timeout"].default
-    entered, release = threading.Event(), threading.Event()
-
-    def slow_add_scan(scan):
-        entered.set()
-        release.wait(30.0)
-        return [_Res(0.3, v=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=np.eye(6))]
-
-    monkeypatch.setattr(node.pipeline, "add_scan", slow_add_scan)
     try:
-        _queue_scan(node)
-        assert entered.wait(10.0)
         t0 = time.monotonic()
         assert node.stop() is False  # still busy after the bounded join
         t_stop = time.monotonic() - t0
@@ -575,21 +581,8 @@ def test_node_stop_is_bounded_while_the_pipeline_is_busy(ros_context, monkeypatc
 
 def test_node_stop_drains_the_scan_in_progress(ros_context, monkeypatch):
     """A normal stop: the scan being processed is finished and published before the worker leaves."""
-    from loglio2_ros.ros.odom_node import OdomNode
-
-    ctx, _ = ros_context
-    node = OdomNode(context=ctx)
-    entered = threading.Event()
-
-    def add_scan(scan):
-        entered.set()
-        time.sleep(0.3)
-        return [_Res(0.3, v=[1.0, 0.0, 0.0], omega=[0.0, 0.0, 0.0], cov=np.eye(6))]
-
-    monkeypatch.setattr(node.pipeline, "add_scan", add_scan)
+    node = _node_inside_a_scan(ros_context, monkeypatch, lambda: time.sleep(0.3))
     try:
-        _queue_scan(node)
-        assert entered.wait(10.0)
         t0 = time.monotonic()
         assert node.stop() is True
         assert time.monotonic() - t0 < 1.0
