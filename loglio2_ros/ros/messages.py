@@ -13,9 +13,6 @@ from typing import Any, Tuple
 
 import numpy as np
 
-# /cloud_registered point layout (little endian, packed: x y z intensity, 16 bytes)
-CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
-
 
 def split_stamp(t: float) -> Tuple[int, int]:
     """Float seconds -> (sec, nanosec) with nanosec in [0, 1e9)."""
@@ -136,17 +133,12 @@ def cloud_msg(points: np.ndarray, t: float, frame_id: str = "camera_init", inten
     16 bytes a point."""
     from sensor_msgs.msg import PointCloud2
 
-    from loglio2_ros.io.pointcloud import to_pointcloud2
+    from loglio2_ros.io.pointcloud import cloud_array, to_pointcloud2
 
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     if intensity is None:
         return to_pointcloud2(pts, split_stamp(t), frame_id, PointCloud2, is_dense=True)
-    inten = np.asarray(intensity, dtype=np.float32).reshape(-1)
-    if inten.shape[0] != pts.shape[0]:
-        raise ValueError(f"intensity has {inten.shape[0]} values for {pts.shape[0]} points")
-    arr = np.empty(pts.shape[0], dtype=CLOUD_DTYPE)
-    arr["x"], arr["y"], arr["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    arr["intensity"] = inten
+    arr = cloud_array(pts, intensity=np.asarray(intensity).reshape(-1), layout="generic")  # x y z intensity, f4
     return to_pointcloud2(arr, split_stamp(t), frame_id, PointCloud2, is_dense=True)
 
 
