@@ -23,7 +23,7 @@ EXAMPLES = """examples:
 """
 
 SCENES = ("street", "indoor", "campus", "tunnel")
-LIDARS = ("hdl32", "vlp16", "os1-64")
+LIDARS = ("hdl32", "vlp16", "os1-64", "hdl64", "os1-128")
 MODES = ("loglio2", "log2i", "pvlio")
 
 
@@ -33,6 +33,41 @@ def _add_sim_args(p: argparse.ArgumentParser, duration: float) -> None:
     p.add_argument("--duration", type=float, default=duration, help="seconds (default %(default)s)")
     p.add_argument("--lidar", choices=LIDARS, default="hdl32")
     p.add_argument("--imu-in-g", dest="imu_in_g", action="store_true", help="accelerometer in g (like Livox)")
+
+
+def _field_list(text: str) -> tuple:
+    fields = tuple(f for f in text.split(",") if f)
+    bad = [f for f in fields if f not in ("time", "ring")]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{','.join(bad)}: only time and ring can be dropped")
+    return fields
+
+
+def _add_sim_variation_args(p: argparse.ArgumentParser) -> None:
+    """`loglio2 sim`'s harder variations (sim.generate's keyword arguments of the same names)."""
+    g = p.add_argument_group("variations")
+    g.add_argument("--t-rest", dest="t_rest", type=float, default=None,
+                   help="seconds at rest first (default 2, or 0 with --initial-speed)")
+    g.add_argument("--initial-speed", dest="initial_speed", type=float, default=0.0,
+                   help="m/s at t=0, up to 15: a moving start along a bend (no rest)")
+    g.add_argument("--drop-fields", dest="drop_fields", type=_field_list, default=(), metavar="time,ring",
+                   help="write the clouds without these fields")
+    g.add_argument("--deskewed", action="store_true",
+                   help="clouds already motion-compensated to the scan stamp, no time field (params: undistort off)")
+    g.add_argument("--imu-grade", dest="imu_grade", choices=("mems", "tactical"), default="mems")
+    g.add_argument("--imu-rate", dest="imu_rate", type=float, default=200.0, help="Hz (default %(default)s)")
+    g.add_argument("--lidar-noise-scale", dest="lidar_noise_scale", type=float, default=1.0,
+                   help="LiDAR noise standard deviations times this")
+    g.add_argument("--imu-noise-scale", dest="imu_noise_scale", type=float, default=1.0,
+                   help="IMU noise and bias standard deviations times this")
+    g.add_argument("--range-noise-slope", dest="range_noise_slope", type=float, default=0.0,
+                   help="extra ranging sigma per metre of range (m/m)")
+    g.add_argument("--dropout", type=float, default=0.0, help="extra fraction of returns missing")
+    g.add_argument("--time-offset", dest="time_offset", type=float, default=0.0,
+                   help="s added to the LiDAR stamps against the IMU clock")
+    g.add_argument("--dynamic-objects", dest="dynamic_objects", type=int, default=0,
+                   help="cars and pedestrians moving through the scene")
+    g.add_argument("--vegetation", action="store_true", help="bushes and tree crowns (scattered returns)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default="mcap")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
+    _add_sim_variation_args(p)
 
     p = sub.add_parser("replay", help="run a recording through the pipeline (--offline) or through the ROS 2 node")
     p.add_argument("bag", help="ROS 2 bag directory (sqlite3/mcap) or ROS 1 .bag")

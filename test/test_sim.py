@@ -97,7 +97,8 @@ def test_imu_in_g_scales_only_acc():
     assert b.meta["imu_in_g"] and not a.meta["imu_in_g"]
 
 
-def test_rest_period_and_imu_noise_matches_params():
+def test_rest_period_and_imu_noise_matches_truth():
+    """About the noise model itself: compared with the generator's truth (rec.truth), not the params."""
     rec = generate("street", 7, 4.0, lidar="vlp16", n_cols=90, noise=True)
     t, xyz, q = rec.gt
     rest = t < 2.0
@@ -107,7 +108,7 @@ def test_rest_period_and_imu_noise_matches_params():
     R0 = so3.matrix_from_quat(q[0])
     gyr = rec.imu.gyro[rest] - rec.bias["gyro"][rest]
     acc = rec.imu.acc[rest] - rec.bias["acc"][rest] - R0.T @ (-G)
-    p = rec.params
+    p = rec.truth
     assert abs(gyr.var() / p["noise_model.gyr_cov"] - 1.0) < 0.12
     assert abs(acc.var() / p["noise_model.acc_cov"] - 1.0) < 0.12
     assert abs(gyr.mean()) < 4 * np.sqrt(p["noise_model.gyr_cov"] / gyr.size)
@@ -147,7 +148,7 @@ def test_points_lie_on_surfaces_only_with_per_column_poses(scene):
 def test_noisy_points_residual_is_at_noise_level():
     rec = generate("street", 3, 6.0, lidar="hdl32", n_cols=360, noise=True)
     r = surface_distance(world_points(rec, rec.scans[-1]), rec.scene)
-    sd = rec.params["noise_model.ranging_cov"]
+    sd = rec.truth["noise_model.ranging_cov"]
     assert 0.25 * sd < np.median(r) < 1.0 * sd, np.median(r)    # |N(0, s)| has median 0.67 s, s >= sigma_d
     assert np.percentile(r, 99) < 0.25
     drop = rec.meta["counters"]["dropout"] / rec.meta["counters"]["rays"]
@@ -199,9 +200,9 @@ def test_beam_directions_and_fields():
             col = s.time / period * model.n_cols
             np.testing.assert_allclose(col, np.round(col), atol=1e-6)
             col = np.round(col).astype(int)
-            if model.layout == "velodyne":      # column-major: time never decreases
+            if model.order == "column":         # column-major: time never decreases
                 assert np.all(np.diff(s.time) >= 0)
-            else:                               # ouster: ring-major rows, time rises along each row
+            else:                               # ring-major rows, time rises along each row
                 assert np.all(np.diff(s.ring) >= 0)
                 for r in (0, model.n_rings // 2, model.n_rings - 1):
                     assert np.all(np.diff(s.time[s.ring == r]) > 0)
@@ -209,7 +210,7 @@ def test_beam_directions_and_fields():
             d = s.points / np.linalg.norm(s.points, axis=1, keepdims=True)
             az = np.pi - 2 * np.pi * col / model.n_cols
             np.testing.assert_allclose(np.cos(np.arctan2(d[:, 1], d[:, 0]) - az), 1.0, atol=1e-9)
-            el = np.deg2rad(np.linspace(model.elev_min_deg, model.elev_max_deg, model.n_rings))[s.ring]
+            el = model.elevations()[s.ring]
             np.testing.assert_allclose(np.arcsin(d[:, 2]), el, atol=1e-9)
             rng_ = np.linalg.norm(s.points, axis=1)
             assert rng_.min() >= model.min_range and rng_.max() <= model.max_range
@@ -289,14 +290,16 @@ def test_params_match_sensor_and_load_as_config():
     rec = generate("tunnel", 0, 0.2, lidar="os1-64")
     p = rec.params
     assert p["preprocess.lidar_type"] == 3 and p["common.imu_topic"] == "/imu/data"
-    n = rec.meta["imu_noise"]
-    assert p["noise_model.gyr_cov"] == pytest.approx(n["gyro_density"] ** 2 * 200.0)
-    assert p["noise_model.b_acc_cov"] == pytest.approx(n["acc_bias_rw"] ** 2 * 200.0)
-    assert p["noise_model.ranging_cov"] == rec.meta["lidar_noise"]["sigma_d"]
+    assert not any(k.startswith(("noise_model.", "cov_scale.")) for k in p)   # honest: sensor keys only
+    n, t = rec.meta["imu_noise"], rec.truth
+    assert t["noise_model.gyr_cov"] == pytest.approx(n["gyro_density"] ** 2 * 200.0)
+    assert t["noise_model.b_acc_cov"] == pytest.approx(n["acc_bias_rw"] ** 2 * 200.0)
+    assert t["noise_model.ranging_cov"] == rec.meta["lidar_noise"]["sigma_d"]
+    grp = yaml.safe_load(params_yaml(t))["/**"]["ros__parameters"]
+    assert isinstance(grp["noise_model"]["ranging_cov"], float)
     text = params_yaml(p)
     doc = yaml.safe_load(text)
     grp = doc["/**"]["ros__parameters"]
-    assert isinstance(grp["noise_model"]["ranging_cov"], float)
     assert isinstance(grp["preprocess"]["scan_rate"], float) and isinstance(grp["preprocess"]["scan_line"], int)
     assert all(isinstance(x, float) for x in grp["mapping"]["extrinsic_R"])
     if importlib.util.find_spec("loglio2_ros.core.config") is not None:

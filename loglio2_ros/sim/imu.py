@@ -7,6 +7,7 @@ with white noise of continuous density sigma (per sqrt(Hz)) sampled as sigma * s
 random-walk biases b_{k+1} = b_k + sigma_b sqrt(dt) xi. The filter's Q blocks (FAST-LIO2
 convention, P += dt^2 F_w Q F_w^T) that match this model are Q = sigma^2 * rate for every block.
 """
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,22 @@ class ImuNoise:
     @staticmethod
     def none():
         return ImuNoise(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @staticmethod
+    def grade(name):
+        """The noise of an IMU grade: "mems" (the defaults above) or "tactical" (a FOG / tactical-grade
+        unit like the INS of a survey car: gyro ~0.2 deg/sqrt(h), ~0.5 deg/h in-run bias, accelerometer
+        ~100 ug/sqrt(Hz) with vehicle vibration, ~0.5 mg initial bias)."""
+        if name == "mems":
+            return ImuNoise()
+        if name == "tactical":
+            return ImuNoise(gyro_density=5.0e-5, acc_density=1.0e-3, gyro_bias_rw=2.0e-7, acc_bias_rw=2.0e-5,
+                            gyro_bias0=5.0e-5, acc_bias0=5.0e-3)
+        raise ValueError(f"unknown imu_grade {name!r}; use mems or tactical")
+
+    def scaled(self, f):
+        """The same unit with every noise and bias standard deviation times f."""
+        return ImuNoise(*(f * v for v in dataclasses.astuple(self)))
 
     def q_blocks(self, rate_hz):
         """noise_model.{gyr,acc,b_gyr,b_acc}_cov matching this model at `rate_hz` (variances)."""

@@ -5,7 +5,8 @@ IMU samples are both derived. Position, velocity, acceleration, orientation and 
 velocity are closed-form derivatives of one parametrisation, so the IMU is exactly consistent with
 the ground truth:
 
-    p(t) = P(s(t)) + z(t) e_z,   s(t) = integral of a cubic B-spline speed (zero for t < t_rest)
+    p(t) = P(s(t)) + z(t) e_z,   s(t) = integral from 0 of a cubic B-spline speed (zero for t < t_rest,
+                                  or the initial speed v0 for t <= 0 on a moving start)
     R(t) = Rz(psi) Ry(theta) Rx(phi),  psi = heading of P'(s) + yaw offset
 
 Offsets (yaw look-around, pitch/roll from suspension or hand motion, heave/bobbing) are sums of
@@ -46,19 +47,24 @@ class Sines:
 class SpeedProfile:
     """Path-parameter speed s'(t) as a cubic B-spline with non-negative coefficients.
 
-    Coefficients of basis functions whose support starts before t_rest are zero, so s'(t) = 0
-    exactly for t <= t_rest (the rest period) and s' >= 0 everywhere (convex-hull property).
+    Coefficients of basis functions whose support starts before t_rest are v0 (zero: a rest), so
+    s'(t) = 0 exactly for t <= t_rest (the rest period), or s'(t) = v0 with s''(0) = 0 for t <= 0
+    on a moving start (t_rest = 0, v0 > 0), and s' >= 0 everywhere (convex-hull property).
     """
 
-    def __init__(self, speeds, dt_knot, t_rest):
+    def __init__(self, speeds, dt_knot, t_rest, v0=0.0):
         k = 3
+        if v0 > 0.0 and t_rest > 0.0:
+            raise ValueError("a moving start (initial speed > 0) has no rest: use t_rest=0")
         # basis j is non-zero before t_rest iff t_j < t_rest iff j < n_zero; the base interval
         # [t_3, t_n] must start at or before t = 0
         n_zero = max(6, 3 + int(np.ceil(t_rest / dt_knot)))
-        coef = np.concatenate([np.zeros(n_zero), np.asarray(speeds, float)])
+        coef = np.concatenate([np.full(n_zero, float(v0)), np.asarray(speeds, float)])
         n = coef.size
         knots = t_rest + dt_knot * (np.arange(n + k + 1) - n_zero)
         self.t_rest = float(t_rest)
+        self.v0 = float(v0)
+        self.n_lead = n_zero
         self.speed = BSpline(knots, coef, k, extrapolate=False)
         self.t_min = knots[k]
         self.t_max = knots[n]
@@ -68,16 +74,32 @@ class SpeedProfile:
         self.pos = self.speed.antiderivative()
         self.acc = self.speed.derivative()
         self.jerk = self.acc.derivative()
+        self.s0 = float(self.pos(0.0)) if self.v0 > 0.0 else 0.0   # s(0) = 0
 
     def scale(self, factor):
-        self.speed = BSpline(self.speed.t, self.speed.c * factor, self.speed.k, extrapolate=False)
+        """Scale the speed after the start (the initial speed v0 stays)."""
+        c = self.speed.c.copy()
+        c[self.n_lead:] *= factor
+        self.speed = BSpline(self.speed.t, c, self.speed.k, extrapolate=False)
         self._rebuild()
+
+    def scale_to(self, s_target, t_end):
+        """Scale the speed after the start so that s(t_end) = s_target (s is linear in the factor)."""
+        s1 = float(self(np.array([t_end]))[0][0])
+        c = self.speed.c.copy()
+        self.scale(0.0)
+        s_lead = float(self(np.array([t_end]))[0][0])
+        self.speed = BSpline(self.speed.t, c, self.speed.k, extrapolate=False)
+        self._rebuild()
+        self.scale((s_target - s_lead) / (s1 - s_lead))
 
     def __call__(self, t):
         t = np.asarray(t, float)
         if np.any(t < self.t_min) or np.any(t > self.t_max):
             raise ValueError(f"time outside the trajectory span [{self.t_min:.3f}, {self.t_max:.3f}] s")
         s, sd, sdd, sddd = self.pos(t), self.speed(t), self.acc(t), self.jerk(t)
+        if self.v0 > 0.0:
+            return s - self.s0, np.maximum(sd, 0.0), sdd, sddd
         before = t <= self.t_rest  # exact rest; the spline is zero there up to round-off
         s = np.where(before, 0.0, s)
         sd = np.where(before, 0.0, np.maximum(sd, 0.0))
@@ -249,17 +271,35 @@ VEHICLE_HEIGHT = 1.6   # IMU height above ground (m)
 HANDHELD_HEIGHT = 1.3
 
 
-def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_rest: float = 2.0) -> Trajectory:
-    """Trajectory for a scene: vehicle for street/campus/tunnel, hand-held walking for indoor."""
+def _curve_at_start(path):
+    """Phase the lateral harmonics of a StraightPath so their curvatures add up at s = 0 (a moving
+    start enters a bend): y''(0) = -sum |A_i| k_i^2."""
+    path.phi = np.where(path.A >= 0.0, 0.5 * np.pi, -0.5 * np.pi)
+
+
+def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_rest: float = 2.0,
+                    initial_speed: float = 0.0) -> Trajectory:
+    """Trajectory for a scene: vehicle for street/campus/tunnel, hand-held walking for indoor.
+
+    initial_speed > 0 (with t_rest = 0) starts moving at that speed along a bend of the path; the
+    speed then wanders from there like the scene's usual speed profile.
+    """
     if scene == "indoor":
         dt_knot, lo, hi, step = 1.0, 1.0, 1.4, 0.2
     else:
         dt_knot, lo, hi, step = 1.2, 3.0, 8.0, 1.5
         if scene == "campus":
             hi = 7.0
+    v0 = float(initial_speed)
+    if not 0.0 <= v0 <= 15.0:
+        raise ValueError(f"initial_speed {v0} m/s: use 0..15 m/s")
     n = int(np.ceil((duration - t_rest) / dt_knot)) + 6
+    if v0 > 0.0:
+        lo, hi = min(lo, v0), max(hi, v0)
     speeds = _speeds(rng, n, lo, hi, step)
-    prof = SpeedProfile(speeds, dt_knot, t_rest)
+    if v0 > 0.0:
+        speeds[0] = v0
+    prof = SpeedProfile(speeds, dt_knot, t_rest, v0)
     if prof.t_max < duration:
         raise RuntimeError("speed profile does not cover the duration")  # cannot happen with n above
 
@@ -270,6 +310,8 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
         else:
             path = StraightPath(0.0, 0.0, [rng.uniform(0.15, 0.35)], [rng.uniform(80.0, 120.0)],
                                 [rng.uniform(0, 2 * np.pi)])
+        if v0 > 0.0:
+            _curve_at_start(path)
         traj = Trajectory("vehicle", path, prof, v_ref=hi, z0=VEHICLE_HEIGHT,
                           pitch_off=Sines.random(rng, (0.002, 0.008), (0.8, 2.0), 2),
                           roll_off=Sines.random(rng, (0.003, 0.012), (0.7, 1.8), 2),
@@ -283,14 +325,6 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
                           roll_off=Sines.random(rng, (0.003, 0.012), (0.7, 1.8), 2),
                           heave=Sines.random(rng, (0.002, 0.006), (1.0, 2.5), 2),
                           pitch0=rng.uniform(-0.01, 0.01), roll0=rng.uniform(-0.01, 0.01))
-        # close the loop: scale the speed so that the path parameter at the end is k perimeters
-        s_end = float(prof(np.array([duration]))[0][0])
-        k = round(s_end / path.perimeter)
-        if k >= 1:
-            prof.scale(k * path.perimeter / s_end)
-        else:
-            log.info("campus: %.1f s is too short for a closed loop (%.0f of %.0f m)", duration, s_end,
-                     path.perimeter)
     elif scene == "indoor":
         path = LoopPath(0.0, 0.0, 9.0, 5.0, harm_amp=[rng.uniform(0.02, 0.05)], harm_n=[2.0],
                         harm_phase=[rng.uniform(0, 2 * np.pi)])
@@ -305,4 +339,17 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
                           pitch0=rng.uniform(-0.05, 0.05), roll0=rng.uniform(-0.03, 0.03))
     else:
         raise ValueError(f"unknown scene {scene!r}")
+    if v0 > 0.0:   # s is not exactly arc length: start at v0 metres per second, not path units
+        g = float(np.linalg.norm(traj.path(np.array([0.0]))[1][0]))
+        speeds[0] = v0 / g
+        traj.speed = prof = SpeedProfile(speeds, dt_knot, t_rest, v0 / g)
+    if scene == "campus":
+        # close the loop: scale the speed so that the path parameter at the end is k perimeters
+        s_end = float(prof(np.array([duration]))[0][0])
+        k = round(s_end / path.perimeter)
+        if k >= 1:
+            prof.scale_to(k * path.perimeter, duration)
+        else:
+            log.info("campus: %.1f s is too short for a closed loop (%.0f of %.0f m)", duration, s_end,
+                     path.perimeter)
     return traj

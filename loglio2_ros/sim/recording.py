@@ -4,6 +4,7 @@ Not a paper section: it replaces the M2DGR-style recordings of the paper's exper
 scenes whose geometry, motion and sensor noise are known exactly. The LiDAR pose is
 T_WL(t) = T_WB(t) * T_LI (body = IMU), with every column cast from its own T_WL(t_c).
 """
+import dataclasses
 from dataclasses import dataclass, field
 import logging
 from pathlib import Path
@@ -15,9 +16,9 @@ import numpy as np
 from ..core import so3
 from ..core.measurements import ImuSamples, Scan
 from .imu import GRAVITY, ImuNoise, simulate_imu
-from .lidar import LidarModel, LidarNoise, beam_directions, get_model, simulate_sweep
+from .lidar import LidarModel, LidarNoise, get_model, simulate_sweep
 from .motion import Trajectory, make_trajectory
-from .scenes import SCENES, Scene, build_scene
+from .scenes import SCENES, Scene, add_dynamic_objects, add_vegetation, build_scene
 
 log = logging.getLogger(__name__)
 
@@ -33,11 +34,15 @@ DEFAULT_ROTVEC_LI = (0.02, -0.035, 0.05)   # rad (about 1.1, -2.0, 2.9 deg)
 class Recording:
     """A simulated recording.
 
-    scans:     list[Scan] (LiDAR frame, motion distorted, ring, time offsets in s, stamp = column 0)
+    scans:     list[Scan] (LiDAR frame, motion distorted unless deskewed, ring, time offsets in s,
+               stamp = column 0 on the LiDAR clock = true time + meta['time_offset'])
     imu:       ImuSamples (body frame; acc in m/s^2, or g when meta['imu_in_g'])
-    gt:        (t (K,), xyz (K,3), quat (K,4) xyzw): body (IMU) pose in the world at the IMU rate
+    gt:        (t (K,), xyz (K,3), quat (K,4) xyzw): body (IMU) pose in the world at the IMU rate (IMU clock)
     extrinsic: (R_LI (3,3), t_LI (3,)): LiDAR pose in the IMU frame
-    params:    dotted ROS parameter names -> values matching the simulated sensors
+    params:    dotted ROS parameter names -> values a user knows of the sensors (topics, LiDAR type and
+               geometry, blind distance, extrinsic, what the cloud carries): never the noise
+    truth:     the generator's noise model as config keys (noise_model.*, cov_scale.*, and the
+               common.lidar_time_offset that undoes the clock offset), for tests about the noise model
     meta:      scene, seed, lidar, noise settings, counters, timing
     scene, trajectory, model: the exact scene primitives, analytic trajectory and LiDAR model
     """
@@ -52,25 +57,28 @@ class Recording:
     trajectory: Trajectory = None
     model: LidarModel = None
     bias: dict = field(default_factory=dict)
+    truth: dict = field(default_factory=dict)
 
     def lidar_pose(self, t):
-        """World pose of the LiDAR at times t: (R_WL (N,3,3), p_WL (N,3)), exact (analytic)."""
+        """World pose of the LiDAR at true (IMU-clock) times t: (R_WL (N,3,3), p_WL (N,3)), exact (analytic)."""
         st = self.trajectory.evaluate(t)
         R_LI, t_LI = self.extrinsic
         return st.R @ R_LI, st.p + st.R @ t_LI
 
 
 def _rngs(scene, seed):
+    """Independent streams: trajectory, scene, imu, lidar, then (used only by the optional layers)
+    moving objects, vegetation layout, foliage return depths."""
     ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(scene.encode())])
-    return [np.random.default_rng(s) for s in ss.spawn(4)]   # trajectory, scene, imu, lidar
+    return [np.random.default_rng(s) for s in ss.spawn(7)]
 
 
-def _params(model: LidarModel, lnoise: LidarNoise, inoise: ImuNoise, imu_rate, R_LI, t_LI) -> dict:
-    q = inoise.q_blocks(imu_rate)
-    return {
+def sensor_params(model: LidarModel, R_LI, t_LI, deskewed=False) -> dict:
+    """The parameters a user sets for these sensors: topics, LiDAR type and geometry, blind distance,
+    extrinsic, and odometry.undistort off for clouds that are already motion-compensated."""
+    p = {
         "common.lid_topic": model.topic,
         "common.imu_topic": IMU_TOPIC,
-        "common.lidar_time_offset": 0.0,
         "preprocess.lidar_type": model.lidar_type,
         "preprocess.scan_line": model.n_rings,
         "preprocess.scan_rate": float(model.rate_hz),
@@ -79,6 +87,17 @@ def _params(model: LidarModel, lnoise: LidarNoise, inoise: ImuNoise, imu_rate, R
         "preprocess.max_range": float(model.max_range),
         "mapping.extrinsic_T": [float(x) for x in t_LI],
         "mapping.extrinsic_R": [float(x) for x in np.asarray(R_LI).reshape(-1)],
+    }
+    if deskewed:
+        p["odometry.undistort"] = False
+    return p
+
+
+def truth_params(lnoise: LidarNoise, inoise: ImuNoise, imu_rate, time_offset=0.0) -> dict:
+    """The generator's noise model (and clock offset) as config keys; not part of a recording's params."""
+    q = inoise.q_blocks(imu_rate)
+    return {
+        "common.lidar_time_offset": -float(time_offset) if time_offset else 0.0,
         "noise_model.ranging_cov": float(lnoise.sigma_d),
         "noise_model.angle_cov": float(lnoise.sigma_omega_deg),
         "noise_model.acc_cov": float(q["acc_cov"]),
@@ -90,15 +109,66 @@ def _params(model: LidarModel, lnoise: LidarNoise, inoise: ImuNoise, imu_rate, R
     }
 
 
+def _params(model: LidarModel, lnoise: LidarNoise, inoise: ImuNoise, imu_rate, R_LI, t_LI) -> dict:
+    """A recording's params (bench.longrun builds its lazily generated recording with this): the sensor
+    keys only; the noise arguments are the generator's and stay out of them."""
+    return sensor_params(model, R_LI, t_LI)
+
+
+DROPPABLE_FIELDS = ("time", "ring")
+# generate()'s keyword arguments that `loglio2 sim` exposes as flags, with their defaults
+DEFAULTS = {"t_rest": 2.0, "imu_rate": 200.0, "initial_speed": 0.0, "drop_fields": (), "deskewed": False,
+            "imu_grade": "mems", "lidar_noise_scale": 1.0, "imu_noise_scale": 1.0, "range_noise_slope": 0.0,
+            "dropout": 0.0, "time_offset": 0.0, "dynamic_objects": 0, "vegetation": False}
+VARIATIONS = tuple(DEFAULTS)
+
+
+def _check_options(drop_fields, imu_grade, lidar_noise_scale, imu_noise_scale, range_noise_slope, dropout,
+                   time_offset, dynamic_objects):
+    bad = [f for f in drop_fields if f not in DROPPABLE_FIELDS]
+    if bad:
+        raise ValueError(f"drop_fields {bad}: only {', '.join(DROPPABLE_FIELDS)} can be dropped")
+    if imu_grade not in ("mems", "tactical"):
+        raise ValueError(f"unknown imu_grade {imu_grade!r}; use mems or tactical")
+    if not (lidar_noise_scale > 0 and imu_noise_scale > 0):
+        raise ValueError("lidar_noise_scale and imu_noise_scale must be positive")
+    if not range_noise_slope >= 0:
+        raise ValueError("range_noise_slope must be >= 0")
+    if not 0.0 <= dropout < 1.0:
+        raise ValueError("dropout must be in [0, 1)")
+    if not abs(time_offset) < 0.5:
+        raise ValueError("time_offset must be within +-0.5 s")
+    if int(dynamic_objects) != dynamic_objects or dynamic_objects < 0:
+        raise ValueError("dynamic_objects must be a non-negative integer")
+
+
+def _deskew(points, col, R_WL, p_WL):
+    """Points of each column moved into the LiDAR frame of column 0 (the scan stamp):
+    p' = R_0^T (R_c p + p_c - p_0)."""
+    pw = np.einsum("nij,nj->ni", R_WL[col], points) + p_WL[col]
+    return (pw - p_WL[0]) @ R_WL[0]
+
+
 def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=False, noise=True, *,
-             n_cols=None, roughness=True, t_rest=2.0, lidar_noise=None, imu_noise=None,
-             extrinsic=None) -> Recording:
+             n_cols=None, roughness=True, t_rest=2.0, lidar_noise=None, imu_noise=None, extrinsic=None,
+             initial_speed=0.0, drop_fields=(), deskewed=False, imu_grade="mems", lidar_noise_scale=1.0,
+             imu_noise_scale=1.0, range_noise_slope=0.0, dropout=0.0, time_offset=0.0, dynamic_objects=0,
+             vegetation=False) -> Recording:
     """Simulate `duration` seconds of `scene` with LiDAR `lidar` and a 6-axis IMU.
 
     noise=False turns off all sensor noise (LiDAR range/bearing/dropouts, IMU white noise and
     biases); the scene's surface roughness stays unless roughness=False. n_cols overrides the
-    LiDAR's columns (fast tests). lidar_noise / imu_noise replace the default noise models.
-    The params always describe the nominal noise models (a filter needs non-zero variances).
+    LiDAR's columns (fast tests). lidar_noise / imu_noise replace the default noise models
+    (imu_grade "mems" or "tactical" picks the IMU's default); lidar_noise_scale / imu_noise_scale
+    multiply their standard deviations; range_noise_slope adds sigma = slope x range to the ranging
+    noise; dropout is a fraction of returns missing on top of the sensor's own.
+    initial_speed > 0 with t_rest=0: a moving start along a bend. drop_fields ("time", "ring")
+    leaves those fields out of the clouds; deskewed=True writes clouds motion-compensated to the
+    scan stamp's pose, without a time field. time_offset shifts the LiDAR stamps against the IMU
+    clock (ground truth stays on the IMU clock). dynamic_objects cars/pedestrians move through the
+    scene; vegetation adds bushes and tree crowns with scattered returns.
+    The params carry only what a user knows of the sensors; rec.truth the generator's noise model
+    (nominal even when noise=False, so a filter given it has non-zero variances).
     """
     t_wall = time.perf_counter()
     if scene not in SCENES:
@@ -109,9 +179,20 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         raise ValueError(f"duration {duration} s is shorter than one sweep ({1.0 / model.rate_hz} s)")
     if imu_rate <= 0:
         raise ValueError("imu_rate must be positive")
-    r_traj, r_scene, r_imu, r_lidar = _rngs(scene, seed)
+    drop_fields = tuple(drop_fields)
+    _check_options(drop_fields, imu_grade, lidar_noise_scale, imu_noise_scale, range_noise_slope, dropout,
+                   time_offset, dynamic_objects)
+    r_traj, r_scene, r_imu, r_lidar, r_dyn, r_veg, r_depth = _rngs(scene, seed)
     lnoise_nom = lidar_noise or LidarNoise()
-    inoise_nom = imu_noise or ImuNoise()
+    inoise_nom = imu_noise or ImuNoise.grade(imu_grade)
+    if lidar_noise_scale != 1.0:
+        lnoise_nom = lnoise_nom.scaled(lidar_noise_scale)
+    if imu_noise_scale != 1.0:
+        inoise_nom = inoise_nom.scaled(imu_noise_scale)
+    if range_noise_slope > 0:
+        lnoise_nom = dataclasses.replace(lnoise_nom, range_slope=float(range_noise_slope))
+    if dropout > 0:
+        lnoise_nom = dataclasses.replace(lnoise_nom, dropout=1.0 - (1.0 - lnoise_nom.dropout) * (1.0 - dropout))
     lnoise = lnoise_nom if noise else LidarNoise.none()
     inoise = inoise_nom if noise else ImuNoise.none()
     if extrinsic is None:
@@ -120,13 +201,19 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         R_LI, t_LI = np.asarray(extrinsic[0], float), np.asarray(extrinsic[1], float)
 
     # trajectory, then a scene laid out around it
-    traj = make_trajectory(scene, r_traj, duration, t_rest)
+    traj = make_trajectory(scene, r_traj, duration, t_rest, initial_speed)
     ts = np.linspace(0.0, duration, max(200, int(duration * 20)))
-    path_xy = traj.evaluate(ts).p[:, :2]
+    path_t = traj.evaluate(ts).p[:, :2]
+    path_xy = path_t
     if traj.path.closed:   # lay the scene out around the whole loop, not just the driven part
         s_all = np.linspace(0.0, traj.path.perimeter, 720, endpoint=False)
         path_xy = np.vstack([path_xy, traj.path(s_all)[0]])
-    sc = build_scene(scene, r_scene, path_xy, (float(path_xy[:, 0].min()), float(path_xy[:, 0].max())))
+    x_range = (float(path_xy[:, 0].min()), float(path_xy[:, 0].max()))
+    sc = build_scene(scene, r_scene, path_xy, x_range)
+    if vegetation:
+        add_vegetation(sc, r_veg, path_xy, x_range)
+    if dynamic_objects:
+        add_dynamic_objects(sc, r_dyn, dynamic_objects, ts, path_t, duration)
     arrays = list(sc.arrays())
     if not roughness:
         arrays[4] = np.zeros_like(arrays[4])
@@ -141,13 +228,16 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
     gt = (t_imu, st.p.copy(), quat)
 
     # motion-distorted sweeps
-    dirs = beam_directions(model)
     n_scans = int(np.floor(duration * model.rate_hz + 1e-9))
     period = 1.0 / model.rate_hz
-    col_off = np.arange(model.n_cols) / model.n_cols * period
+    col_off = model.column_offsets()
+    has_time = "time" not in drop_fields and not deskewed
+    has_ring = "ring" not in drop_fields
     scans = []
     totals = {"rays": 0, "no_return": 0, "too_close": 0, "dropout": 0}
     t_cast = 0.0
+    n_dynamic_pts = 0
+    moving = arrays[8]
     for k in range(n_scans):
         stamp = k * period
         tc = np.minimum(stamp + col_off, duration)
@@ -155,13 +245,17 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         R_WL = sk.R @ R_LI
         p_WL = sk.p + sk.R @ t_LI
         t0 = time.perf_counter()
-        sw = simulate_sweep(model, arrays, p_WL, R_WL, lnoise, r_lidar, dirs)
+        sw = simulate_sweep(model, arrays, p_WL, R_WL, lnoise, r_lidar, model.directions(k), t_col=tc,
+                            veg_rng=r_depth)
         t_cast += time.perf_counter() - t0
         for key in totals:
             totals[key] += sw["counters"][key]
-        scans.append(Scan(stamp=stamp, points=sw["points"], intensity=sw["intensity"], ring=sw["ring"],
-                          time=col_off[sw["col"]], time_unit="s", frame_id=LIDAR_FRAME,
-                          meta={"counters": sw["counters"]}))
+        n_dynamic_pts += int(moving[sw["prim"]].sum())
+        pts = _deskew(sw["points"], sw["col"], R_WL, p_WL) if deskewed else sw["points"]
+        scans.append(Scan(stamp=stamp + time_offset, points=pts,
+                          intensity=sw["intensity"], ring=sw["ring"] if has_ring else None,
+                          time=col_off[sw["col"]] if has_time else None, time_unit="s" if has_time else "none",
+                          frame_id=LIDAR_FRAME, meta={"counters": sw["counters"]}))
     wall = time.perf_counter() - t_wall
     meta = {
         "scene": scene, "seed": int(seed), "duration": duration, "lidar": model.name, "n_cols": model.n_cols,
@@ -171,11 +265,16 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         "counters": totals, "n_primitives": len(sc), "primitives": sc.counts(),
         "path_length_m": traj.path_length(duration), "wall_s": wall, "cast_s": t_cast,
         "imu_topic": IMU_TOPIC, "lidar_topic": model.topic, "lidar_frame": LIDAR_FRAME, "imu_frame": IMU_FRAME,
+        "initial_speed": float(initial_speed), "drop_fields": drop_fields, "deskewed": bool(deskewed),
+        "imu_grade": imu_grade, "lidar_noise_scale": float(lidar_noise_scale),
+        "imu_noise_scale": float(imu_noise_scale), "range_noise_slope": float(range_noise_slope),
+        "dropout": float(dropout), "time_offset": float(time_offset), "dynamic_objects": int(dynamic_objects),
+        "dynamic_points": n_dynamic_pts, "vegetation": bool(vegetation),
     }
     log.info("simulated %s/%s: %d scans, %.0f points/scan, %d IMU samples in %.1f s", scene, model.name,
              len(scans), np.mean([len(s) for s in scans]) if scans else 0.0, len(imu), wall)
-    return Recording(scans, imu, gt, (R_LI, t_LI), _params(model, lnoise_nom, inoise_nom, imu_rate, R_LI, t_LI),
-                     meta, sc, traj, model, {"gyro": bg, "acc": ba})
+    return Recording(scans, imu, gt, (R_LI, t_LI), sensor_params(model, R_LI, t_LI, deskewed), meta, sc, traj,
+                     model, {"gyro": bg, "acc": ba}, truth_params(lnoise_nom, inoise_nom, imu_rate, time_offset))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,11 +310,15 @@ def _remove_old_bag(bag: Path) -> None:
 
 
 def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) -> dict:
-    """Write out_dir/bag (ROS 2 bag dir, or bag.bag for ros1), groundtruth.tum, params.yaml.
+    """Write out_dir/bag (ROS 2 bag dir, or bag.bag for ros1), groundtruth.tum, params.yaml (the
+    sensor keys, rec.params) and truth.yaml (the generator's noise model, rec.truth, in the same
+    format: a config overlay for tests about the noise model).
 
     Messages are written in arrival order: a sweep when its last column has fired (bag time =
-    stamp + period, header stamp = scan start), IMU samples at their stamps. An existing bag is
-    an error unless overwrite=True. Returns dict(bag=Path, groundtruth=Path, params=Path).
+    true stamp + period, header stamp = scan start on the LiDAR clock), IMU samples at their
+    stamps. A cloud lacking its time or ring field is written with the generic layout holding only
+    the fields it has. An existing bag is an error unless overwrite=True.
+    Returns dict(bag=Path, groundtruth=Path, params=Path, truth=Path).
     """
     from ..io.bags import BagWriter, imu_message, pointcloud_message
     from ..io.pointcloud import cloud_array
@@ -232,7 +335,8 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
     lid_topic = rec.params["common.lid_topic"]
     imu_topic = rec.params["common.imu_topic"]
     period = 1.0 / float(rec.params["preprocess.scan_rate"])
-    events = [(float(s.stamp) + period, 0, i) for i, s in enumerate(rec.scans)]
+    offset = float(rec.meta.get("time_offset", 0.0))
+    events = [(float(s.stamp) - offset + period, 0, i) for i, s in enumerate(rec.scans)]
     events += [(float(t), 1, j) for j, t in enumerate(rec.imu.t)]
     events.sort()
     with BagWriter(bag, storage=storage) as w:
@@ -244,20 +348,33 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
                 w.write(imu_topic, t_ns, imu_message(rec.imu.t[i], rec.imu.gyro[i], rec.imu.acc[i], frame_id=IMU_FRAME))
             else:
                 s = rec.scans[i]
-                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=layout)
+                lay = layout if s.ring is not None and s.time is not None else "generic"
+                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=lay)
                 w.write(lid_topic, t_ns, pointcloud_message(arr, s.stamp, frame_id=LIDAR_FRAME))
     gt_path = out / "groundtruth.tum"
     write_tum(gt_path, *rec.gt)
     params_path = out / "params.yaml"
     params_path.write_text(params_yaml(rec.params))
-    return {"bag": bag, "groundtruth": gt_path, "params": params_path}
+    truth_path = out / "truth.yaml"
+    truth_path.write_text(params_yaml(rec.truth))
+    return {"bag": bag, "groundtruth": gt_path, "params": params_path, "truth": truth_path}
 
 
 def run_cli(args) -> int:
-    """`loglio2 sim`: generate and write a recording, print what was generated."""
+    """`loglio2 sim`: generate and write a recording, print what was generated (exit 2 and one line
+    on an invalid option)."""
+    import sys
+
     t0 = time.perf_counter()
-    rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=getattr(args, "lidar", "hdl32"),
-                   imu_in_g=bool(getattr(args, "imu_in_g", False)))
+    variations = {k: getattr(args, k) for k in VARIATIONS if getattr(args, k, None) is not None}
+    if "t_rest" not in variations:
+        variations["t_rest"] = 0.0 if variations.get("initial_speed", 0.0) > 0 else 2.0
+    try:
+        rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=getattr(args, "lidar", "hdl32"),
+                       imu_in_g=bool(getattr(args, "imu_in_g", False)), **variations)
+    except ValueError as e:
+        print(f"loglio2 sim: {e}", file=sys.stderr)
+        return 2
     t_gen = time.perf_counter() - t0
     paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"),
                             overwrite=bool(getattr(args, "overwrite", False)))
@@ -273,6 +390,10 @@ def run_cli(args) -> int:
           f"path length {m['path_length_m']:.1f} m")
     print(f"wall time: {wall:.1f} s (generate {t_gen:.1f} s, ray casting {m['cast_s']:.1f} s, "
           f"writing {wall - t_gen:.1f} s)")
+    changed = {k: m[k] for k in VARIATIONS if k in m and m[k] != DEFAULTS.get(k)}
+    if changed:
+        print("variations: " + ", ".join(f"{k}={v}" for k, v in changed.items()) +
+              (f"; {m['dynamic_points']} points on moving objects" if m["dynamic_objects"] else ""))
     for k, p in paths.items():
         print(f"  {k}: {p}")
     return 0

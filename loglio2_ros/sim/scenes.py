@@ -8,6 +8,11 @@ surface residuals against the true geometry:
 - cylinder: vertical, centre xy, radius, z range (poles, pillars, tree trunks and crowns)
 - quad: finite plane, centre, unit normal, in-plane axes u, v = n x u, half sizes (ground, walls,
   slanted roofs, ramps, tunnel arch facets)
+- foliage: vertical cylinder volume with a mean free path (bushes, tree crowns): a ray returns from
+  a random depth inside it, or passes through, so its returns scatter instead of lying on a surface
+
+Any primitive may move at a constant velocity (cars and pedestrians driving or walking through the
+scene): its data give its place at t = 0, and it sits at data + vel t at time t.
 
 Surface roughness is a deterministic bump field h(p) = A/3 sum_i sin(k_i . p + phi_i), |h| <= A,
 applied along the surface normal at the hit point (A per primitive).
@@ -19,8 +24,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-BOX, CYL, QUAD = 0, 1, 2
-PRIM_NAMES = {BOX: "box", CYL: "cylinder", QUAD: "quad"}
+BOX, CYL, QUAD, VEG = 0, 1, 2, 3
+PRIM_NAMES = {BOX: "box", CYL: "cylinder", QUAD: "quad", VEG: "foliage"}
 N_DATA = 14
 
 SCENES = ("street", "indoor", "campus", "tunnel")
@@ -38,12 +43,14 @@ class Scene:
     rough: list = field(default_factory=list)   # roughness amplitude (m)
     refl: list = field(default_factory=list)    # reflectivity 0..1 (intensity model)
     label: list = field(default_factory=list)
+    vel: list = field(default_factory=list)     # (3,) velocity of a moving primitive (m/s), zeros if static
     waves: np.ndarray = None                    # (3, 4): k_x, k_y, k_z, phase
 
     # -- builders ---------------------------------------------------------------------------
-    def _add(self, t, data, bc, br, rough, refl, label):
+    def _add(self, t, data, bc, br, rough, refl, label, vel=(0.0, 0.0, 0.0)):
         d = np.zeros(N_DATA)
         d[: len(data)] = data
+        self.vel.append(np.asarray(vel, float))
         self.ptype.append(t)
         self.pdata.append(d)
         self.bc.append(np.asarray(bc, float)[:2])
@@ -52,13 +59,17 @@ class Scene:
         self.refl.append(float(refl))
         self.label.append(label)
 
-    def add_box(self, center, half, yaw=0.0, rough=0.003, refl=0.5, label="box"):
+    def add_box(self, center, half, yaw=0.0, rough=0.003, refl=0.5, label="box", vel=(0.0, 0.0, 0.0)):
         c = np.asarray(center, float)
         h = np.abs(np.asarray(half, float))
-        self._add(BOX, [*c, *h, np.cos(yaw), np.sin(yaw)], c, np.hypot(h[0], h[1]), rough, refl, label)
+        self._add(BOX, [*c, *h, np.cos(yaw), np.sin(yaw)], c, np.hypot(h[0], h[1]), rough, refl, label, vel)
 
-    def add_cylinder(self, cx, cy, r, z0, z1, rough=0.002, refl=0.5, label="cylinder"):
-        self._add(CYL, [cx, cy, r, z0, z1], (cx, cy), r, rough, refl, label)
+    def add_cylinder(self, cx, cy, r, z0, z1, rough=0.002, refl=0.5, label="cylinder", vel=(0.0, 0.0, 0.0)):
+        self._add(CYL, [cx, cy, r, z0, z1], (cx, cy), r, rough, refl, label, vel)
+
+    def add_foliage(self, cx, cy, r, z0, z1, mfp, refl=0.2, label="foliage"):
+        """Foliage volume: returns at a depth ~ Exp(mfp) past the entry point, if still inside."""
+        self._add(VEG, [cx, cy, r, z0, z1, mfp], (cx, cy), r, 0.0, refl, label)
 
     def add_quad(self, center, normal, u, hu, hv, rough=0.003, refl=0.5, label="quad"):
         c = np.asarray(center, float)
@@ -77,10 +88,13 @@ class Scene:
         self.add_quad((cx, cy, 0.0), (0, 0, 1), (1, 0, 0), half, half, rough, refl, "ground")
 
     def arrays(self):
-        """(ptype int64 (P,), pdata (P,14), bc (P,2), br (P,), rough (P,), refl (P,), waves (3,4))."""
+        """(ptype int64 (P,), pdata (P,14), bc (P,2), br (P,), rough (P,), refl (P,), waves (3,4),
+        vel (P,3), moving bool (P,))."""
+        vel = np.asarray(self.vel, float).reshape(-1, 3)
         return (np.asarray(self.ptype, np.int64), np.asarray(self.pdata, float).reshape(-1, N_DATA),
                 np.asarray(self.bc, float).reshape(-1, 2), np.asarray(self.br, float),
-                np.asarray(self.rough, float), np.asarray(self.refl, float), self.waves)
+                np.asarray(self.rough, float), np.asarray(self.refl, float), self.waves,
+                vel, np.any(vel != 0.0, axis=1))
 
     def __len__(self):
         return len(self.ptype)
@@ -355,6 +369,98 @@ def build_indoor(rng, path_xy):
         sc.add_quad((cx, cy, 1.0), n, (0, 1, 0), 1.0, 0.5 * np.hypot(run, 2.0), rough=0.001, refl=0.5,
                     label="ramp")
     return sc
+
+
+# -- moving objects and vegetation (optional layers on top of a scene) ---------------------------
+
+# lateral offset ranges from the driven path (m): cars in a lane beside it, pedestrians on the walkway
+_DYNAMIC_OFFSETS = {"street": ((3.5, 4.5), (5.5, 8.0)), "tunnel": ((2.3, 2.7), (3.0, 3.4)),
+                    "campus": ((3.5, 5.0), (2.5, 5.0)), "indoor": (None, (1.5, 3.0))}
+
+
+def add_dynamic_objects(sc, rng, n, t_path, p_path, duration):
+    """n cars (boxes) and pedestrians (cylinders) moving at constant velocity through the scene.
+
+    Object i passes beside the driven path when the sensor is there (at a random instant of the
+    recording, a lateral offset from _DYNAMIC_OFFSETS), moving along or against the path direction:
+    cars at 4-12 m/s, pedestrians at 0.8-1.6 m/s (indoor: pedestrians only).
+    t_path (M,), p_path (M,2): the body path sampled in time.
+    """
+    car_off, ped_off = _DYNAMIC_OFFSETS[sc.name]
+    for _ in range(int(n)):
+        t_i = rng.uniform(0.15, 0.85) * duration
+        j = int(np.clip(np.searchsorted(t_path, t_i), 1, len(t_path) - 1))
+        tan = p_path[j] - p_path[j - 1]
+        if np.linalg.norm(tan) < 1e-6:          # at rest there: use the path ahead
+            ahead = p_path[j:] - p_path[j]
+            k = int(np.argmax(np.linalg.norm(ahead, axis=1) > 0.5)) if len(ahead) else 0
+            tan = ahead[k] if k > 0 else np.array([1.0, 0.0])
+        tan = tan / np.linalg.norm(tan)
+        nrm = np.array([-tan[1], tan[0]])
+        heading = tan * rng.choice([-1.0, 1.0])
+        side = rng.choice([-1.0, 1.0])
+        if car_off is not None and rng.random() < 0.6:
+            pos = p_path[j] + side * rng.uniform(*car_off) * nrm
+            v = heading * rng.uniform(4.0, 12.0)
+            L, W, H = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
+            c0 = pos - v * t_i
+            sc.add_box((c0[0], c0[1], 0.2 + 0.5 * H), (0.5 * L, 0.5 * W, 0.5 * H), np.arctan2(v[1], v[0]),
+                       rough=0.001, refl=rng.uniform(0.2, 0.9), label="moving_car", vel=(v[0], v[1], 0.0))
+        else:
+            pos = p_path[j] + side * rng.uniform(*ped_off) * nrm
+            v = heading * rng.uniform(0.8, 1.6)
+            c0 = pos - v * t_i
+            sc.add_cylinder(c0[0], c0[1], rng.uniform(0.2, 0.3), 0.0, rng.uniform(1.6, 1.9), rough=0.01,
+                            refl=rng.uniform(0.2, 0.6), label="pedestrian", vel=(v[0], v[1], 0.0))
+
+
+def add_vegetation(sc, rng, path_xy, x_range=None):
+    """Bushes and tree crowns as foliage volumes (scattered, non-planar returns), trunks as solid
+    cylinders: along both sidewalks of the street, beside the campus loop, potted plants indoors;
+    none in the tunnel."""
+    def tree(x, y, crown_r):
+        trunk_h = rng.uniform(2.2, 3.5)
+        sc.add_cylinder(x, y, rng.uniform(0.1, 0.25), 0.0, trunk_h + 0.5, rough=0.01, refl=0.3, label="trunk")
+        sc.add_foliage(x, y, crown_r, trunk_h, trunk_h + rng.uniform(2.0, 4.0), rng.uniform(0.3, 0.6), label="crown")
+
+    if sc.name == "street":
+        x0, x1 = x_range[0] - 60.0, x_range[1] + 90.0
+        for side in (-1.0, 1.0):
+            x = x0 + rng.uniform(0.0, 8.0)
+            while x < x1:
+                y = side * rng.uniform(9.3, 10.0)
+                if rng.random() < 0.5:
+                    tree(x, y, rng.uniform(1.2, 2.2))
+                else:
+                    sc.add_foliage(x, y, rng.uniform(0.4, 0.9), 0.0, rng.uniform(0.6, 1.3), rng.uniform(0.15, 0.35),
+                                   label="bush")
+                x += rng.uniform(6.0, 18.0)
+    elif sc.name in ("campus", "indoor"):
+        indoor = sc.name == "indoor"
+        n, placed, tries = (6 if indoor else 30), 0, 0
+        centre = path_xy.mean(0)
+        half = 0.5 * (path_xy.max(0) - path_xy.min(0)) + (1.0 if indoor else 15.0)
+        while placed < n and tries < 2000:
+            tries += 1
+            x, y = centre + rng.uniform(-1.0, 1.0, 2) * half
+            if indoor and (abs(x) > 14.0 or abs(y) > 9.0):
+                continue
+            d = _dist_to_path([[x, y]], path_xy)[0]
+            if indoor:
+                if not 1.0 < d < 4.0:
+                    continue
+                sc.add_foliage(x, y, rng.uniform(0.25, 0.45), 0.0, rng.uniform(0.8, 1.6), rng.uniform(0.1, 0.2),
+                               label="plant")
+            elif rng.random() < 0.5:
+                if not 2.0 < d < 8.0:
+                    continue
+                sc.add_foliage(x, y, rng.uniform(0.5, 1.2), 0.0, rng.uniform(0.6, 1.5), rng.uniform(0.15, 0.35),
+                               label="bush")
+            else:
+                if not 4.5 < d < 20.0:
+                    continue
+                tree(x, y, rng.uniform(1.5, 3.0))
+            placed += 1
 
 
 def build_scene(name, rng, path_xy, x_range=None) -> Scene:
