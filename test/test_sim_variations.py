@@ -332,3 +332,39 @@ def test_cli_sim_variations(tmp_path, capsys):
     assert truth["noise_model"]["gyr_cov"] == pytest.approx(5.0e-5 ** 2 * 100.0)
     assert main(["sim", "--duration", "0.5", "--out", str(tmp_path / "bad"), "--initial-speed", "30"]) == 2
     assert "0..15" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# the layout table's extension point (a non-repetitive pattern, as a Livox model registers itself)
+# ---------------------------------------------------------------------------------------------
+def test_a_registered_pattern_that_changes_every_sweep():
+    import dataclasses
+
+    from loglio2_ros.sim import LidarModel, register_lidar
+
+    @dataclasses.dataclass(frozen=True)
+    class Rosette(LidarModel):
+        def directions(self, k):
+            C, R = self.n_cols, self.n_rings
+            phase = 2.0 * np.pi * (np.arange(C)[:, None] / C * 7.0 + np.arange(R)[None, :] / R) + 2.4 * k
+            half = np.deg2rad(35.0) * np.abs(np.sin(0.5 * phase))      # petals inside a 70 deg cone
+            d = np.stack([np.cos(half), np.sin(half) * np.cos(phase), np.sin(half) * np.sin(phase)], -1)
+            e1 = np.cross(d, [0.0, 0.0, 1.0])
+            e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+            return d, e1, np.cross(d, e1)
+
+    model = Rosette("rosette-test", 4, -35.0, 35.0, 500, layout="generic", lidar_type=5, topic="/rosette")
+    register_lidar(model)
+    try:
+        rec = generate("indoor", 2, 0.2, lidar="rosette-test", noise=False)
+    finally:
+        LIDAR_MODELS.pop("rosette-test")
+    assert len(rec.scans) == 2
+    for k, s in enumerate(rec.scans):
+        col = np.round(s.time * 10.0 * 500).astype(int)
+        d_ref = model.directions(k)[0][col, s.ring]
+        d = s.points / np.linalg.norm(s.points, axis=1, keepdims=True)
+        np.testing.assert_allclose(d, d_ref, atol=1e-9)
+        assert len(s) > 0.9 * 2000
+    a, b = (model.directions(k)[0] for k in (0, 1))
+    assert np.degrees(np.arccos(np.clip((a * b).sum(-1), -1, 1))).mean() > 1.0   # not repeating

@@ -343,6 +343,9 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
         g = float(np.linalg.norm(traj.path(np.array([0.0]))[1][0]))
         speeds[0] = v0 / g
         traj.speed = prof = SpeedProfile(speeds, dt_knot, t_rest, v0 / g)
+        a0 = np.linalg.norm(traj.evaluate(np.array([0.0])).a[0, :2])
+        if a0 > 5.0:
+            log.warning("%s: starting at %.1f m/s on this path means %.1f m/s^2 of lateral acceleration", scene, v0, a0)
     if scene == "campus":
         # close the loop: scale the speed so that the path parameter at the end is k perimeters
         s_end = float(prof(np.array([duration]))[0][0])

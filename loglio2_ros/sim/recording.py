@@ -349,7 +349,8 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
             else:
                 s = rec.scans[i]
                 lay = layout if s.ring is not None and s.time is not None else "generic"
-                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=lay)
+                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=lay,
+                                  stamp=s.stamp)   # absolute-time layouts (livox, hesai) need the stamp
                 w.write(lid_topic, t_ns, pointcloud_message(arr, s.stamp, frame_id=LIDAR_FRAME))
     gt_path = out / "groundtruth.tum"
     write_tum(gt_path, *rec.gt)
