@@ -66,11 +66,11 @@ class Recording:
         return st.R @ R_LI, st.p + st.R @ t_LI
 
 
-def _rngs(scene, seed):
-    """Independent streams: trajectory, scene, imu, lidar, then (used only by the optional layers)
-    moving objects, vegetation layout, foliage return depths."""
+def _rngs(scene, seed, n=4):
+    """Independent streams: trajectory, scene, imu, lidar, then with n=7 (used only by the optional
+    layers) moving objects, vegetation layout, foliage return depths; the first four do not depend on n."""
     ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(scene.encode())])
-    return [np.random.default_rng(s) for s in ss.spawn(7)]
+    return [np.random.default_rng(s) for s in ss.spawn(n)]
 
 
 def sensor_params(model: LidarModel, R_LI, t_LI, deskewed=False) -> dict:
@@ -182,7 +182,7 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
     drop_fields = tuple(drop_fields)
     _check_options(drop_fields, imu_grade, lidar_noise_scale, imu_noise_scale, range_noise_slope, dropout,
                    time_offset, dynamic_objects)
-    r_traj, r_scene, r_imu, r_lidar, r_dyn, r_veg, r_depth = _rngs(scene, seed)
+    r_traj, r_scene, r_imu, r_lidar, r_dyn, r_veg, r_depth = _rngs(scene, seed, 7)
     lnoise_nom = lidar_noise or LidarNoise()
     inoise_nom = imu_noise or ImuNoise.grade(imu_grade)
     if lidar_noise_scale != 1.0:
