@@ -154,8 +154,7 @@ def test_reference_m2dgr_yaml_loads_and_names_what_it_does_not_use(tmp_path, cap
     assert Config().time_unit == "auto"
     unused = sorted(r.getMessage().split("'")[1] for r in caplog.records if "is not used" in r.getMessage())
     assert unused == sorted(["mapping.max_cov_points_size", "mapping.fov_degree",
-                             "mapping.extrinsic_est_en", "publish.scan_bodyframe_pub_en", "pcd_save.pcd_save_en",
-                             "pcd_save.interval", "log.enable", "normal.project_name", "normal.compute_table",
+                             "mapping.extrinsic_est_en", "log.enable", "normal.project_name", "normal.compute_table",
                              "normal.ring_table_dir", "cov_scale.visual_ray_scale", "cov_scale.visual_tan_scale",
                              "cov_scale.visual_a_scale"])
 

@@ -27,15 +27,15 @@ TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
 
 log = logging.getLogger(__name__)
 
-# Keys of the reference YAMLs (LOG-LIO2 config/m2dgr.yaml, PV-LIO; anchors §1.2 and §4.1) that this
-# implementation has no use for: accepted with one warning each (why), so a reference file loads as it is.
+# Keys of the reference YAMLs (LOG-LIO2 config/*.yaml, PV-LIO, FAST-LIO ROS 1 and ROS 2 config/*.yaml) that
+# this implementation has no use for: accepted with one warning each (why), so a reference file loads as it is.
 # A group name ending in "." covers the whole group.
 REFERENCE_KEYS_UNUSED = {
     "preprocess.feature_extract_enable": "no feature extraction (Ring-FALS normals instead)",
+    "feature_extract_enable": "no feature extraction (Ring-FALS normals instead)",
     "mapping.max_cov_points_size": "plane covariance updates stop at mapping.max_points_size (n_max)",
     "mapping.fov_degree": "unused by the voxel-map reference too",
     "mapping.extrinsic_est_en": "no online extrinsic estimation",
-    "publish.scan_bodyframe_pub_en": "no body-frame cloud topic",
     "normal.project_name": "the Ring-FALS table is computed at start-up, not loaded",
     "normal.compute_table": "the Ring-FALS table is computed at start-up, not loaded",
     "normal.ring_table_dir": "the Ring-FALS table is computed at start-up, not loaded",
@@ -47,8 +47,28 @@ REFERENCE_KEYS_UNUSED = {
     "cov_scale.visual_ray_scale": "visualisation scale of the reference's RViz markers",
     "cov_scale.visual_tan_scale": "visualisation scale of the reference's RViz markers",
     "cov_scale.visual_a_scale": "visualisation scale of the reference's RViz markers",
-    "pcd_save.": "no PCD map saving",
-    "log.": "timing goes into the run summary",
+    "cov_incremental.num_update_thread": "plane updates run in the worker's numba kernels, not a thread pool",
+    "ground_truth.": "the reference's evaluation extrinsic (GNSS/prism in the IMU frame), not used by the odometry",
+    "filter_size_map": "no ikd-tree: the voxel map keeps up to mapping.max_points_size points per voxel",
+    "filter_size_corner": "no corner features",
+    "cube_side_length": "no ikd-tree local-map cube: voxels farther than mapping.det_range are dropped",
+    "runtime_pos_log_enable": "timing goes into /diagnostics and the run summary",
+    "publish.effect_map_en": "no effective-points topic",
+    "log.": "timing goes into /diagnostics and the run summary",
+}
+
+# Keys of the reference YAMLs with the same meaning as one of ours under another name (FAST-LIO keeps the IMU
+# noise in `mapping`, its scan leaf is `filter_size_surf`, ...): read as the key they name, logged once.
+REFERENCE_ALIASES = {
+    "mapping.acc_cov": "noise_model.acc_cov",
+    "mapping.gyr_cov": "noise_model.gyr_cov",
+    "mapping.b_acc_cov": "noise_model.b_acc_cov",
+    "mapping.b_gyr_cov": "noise_model.b_gyr_cov",
+    "common.time_offset_lidar_to_imu": "common.lidar_time_offset",  # both are added to the LiDAR stamps
+    "point_filter_num": "preprocess.point_filter_num",
+    "max_iteration": "mapping.max_iteration",
+    "filter_size_surf": "mapping.down_sample_size",
+    "map_file_path": "pcd_save.map_file_path",
 }
 
 
@@ -58,6 +78,25 @@ def reference_key_unused(key: str) -> Optional[str]:
         return REFERENCE_KEYS_UNUSED[key]
     group = key.split(".", 1)[0] + "."
     return REFERENCE_KEYS_UNUSED.get(group) if "." in key else None
+
+
+def resolve_aliases(values: Dict[str, Any], source: str = "parameters") -> Dict[str, Any]:
+    """`values` with the keys of REFERENCE_ALIASES renamed to ours (logged once each). An alias given together
+    with its key and a different value is a ConfigError naming both."""
+    out = {k: v for k, v in values.items() if k not in REFERENCE_ALIASES}
+    errors = []
+    for alias, key in REFERENCE_ALIASES.items():
+        if alias not in values:
+            continue
+        if key in values and values[key] != values[alias]:
+            errors.append(f"'{alias}' = {values[alias]!r} and '{key}' = {values[key]!r} in {source} disagree "
+                          f"(they are the same parameter; keep one)")
+            continue
+        log.info("parameter '%s' in %s read as '%s'", alias, source, key)
+        out[key] = values[alias]
+    if errors:
+        raise ConfigError("; ".join(errors))
+    return out
 
 
 def unknown_key_message(key: str, known, source: str) -> str:
@@ -250,6 +289,46 @@ class Publish:
                                                            _range(1, 1000)))
     odom_frame: str = field(default="camera_init", metadata=_meta("odometry (world) frame id"))
     body_frame: str = field(default="body", metadata=_meta("IMU (body) frame id"))
+    base_frame: str = field(default="", metadata=_meta(
+        "frame whose pose Odometry and TF carry (e.g. base_link); empty: the IMU (body) frame. The odom frame is "
+        "then the base frame at the start: T_odom_base = T_base_imu T_odom_imu T_base_imu^-1"))
+    base_extrinsic_T: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0], metadata=_meta(
+        "IMU (body) position in publish.base_frame (m), T_base_imu", _length(3)))
+    base_extrinsic_R: List[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                                          metadata=_meta("IMU (body) rotation in publish.base_frame, row-major 3x3",
+                                                         _rotation))
+    base_extrinsic_from_tf: bool = field(default=False, metadata=_meta(
+        "look T_base_imu (base_frame <- body_frame) up in TF instead of base_extrinsic_T/R (needs tf2_ros); "
+        "odometry waits for it (counted in results_waiting_base_tf)"))
+    lidar_frame: str = field(default="", metadata=_meta(
+        "LiDAR frame id: the static body -> lidar transform (mapping.extrinsic_*) is sent for it and the clouds' "
+        "frame_id is checked against it (warned once); empty: the first cloud's frame_id"))
+    tf: bool = field(default=True, metadata=_meta(
+        "send odom -> base TF (off when an EKF or wheel odometry publishes that transform)"))
+    invert_tf: bool = field(default=False, metadata=_meta(
+        "send the TF as base -> odom (for a TF tree where the base frame already has a parent)"))
+    scan_bodyframe_pub_en: bool = field(default=True, metadata=_meta(
+        "publish cloud_registered_body (the registered scan in the body frame)"))
+    map_en: bool = field(default=True, metadata=_meta("publish Laser_map (downsampled map cloud, transient-local)"))
+    map_rate: float = field(default=0.2, metadata=_meta("Laser_map publish rate (Hz)", _positive))
+    map_voxel_size: float = field(default=0.2, metadata=_meta(
+        "leaf of the accumulated map cloud (Laser_map, map_save, pcd_save) (m)", _positive))
+    planes_full_period: float = field(default=10.0, metadata=_meta(
+        "planes: the whole plane map is re-sent this often (s) and at once to a new subscriber", _positive))
+    no_data_timeout: float = field(default=5.0, metadata=_meta(
+        "warn when a subscribed topic has delivered nothing for this long (s), naming the publishers seen",
+        _positive))
+    diagnostics_rate: float = field(default=1.0, metadata=_meta("/diagnostics publish rate (Hz)", _positive))
+
+
+@dataclass
+class PcdSave:
+    pcd_save_en: bool = field(default=False, metadata=_meta(
+        "write the accumulated map to pcd_save.map_file_path at shutdown (map_save writes it on demand)"))
+    interval: int = field(default=-1, metadata=_meta(
+        "-1: one file at shutdown; N > 0: also a file of every N scans (<path stem>_<k>.pcd)", _range(-1, 1_000_000)))
+    map_file_path: str = field(default="PCD/scans.pcd", metadata=_meta(
+        "PCD file map_save and pcd_save write (binary, x y z intensity, odom frame; relative to the working dir)"))
 
 
 GROUPS = {
@@ -262,6 +341,7 @@ GROUPS = {
     "normal": Normal,
     "odometry": Odometry,
     "publish": Publish,
+    "pcd_save": PcdSave,
 }
 
 
@@ -285,6 +365,7 @@ class Config:
     normal: Normal = field(default_factory=Normal)
     odometry: Odometry = field(default_factory=Odometry)
     publish: Publish = field(default_factory=Publish)
+    pcd_save: PcdSave = field(default_factory=PcdSave)
 
     # ---- derived values, resolved in one place ----
     @property
@@ -322,11 +403,12 @@ class Config:
     def from_flat(values: Dict[str, Any], source: str = "parameters") -> "Config":
         """Build and validate from dotted keys; unknown keys and wrong types raise ConfigError.
 
-        Keys of the reference YAMLs that are not used here (REFERENCE_KEYS_UNUSED) are skipped with a warning."""
+        Keys of the reference YAMLs are read under our name (REFERENCE_ALIASES) or, when not used here
+        (REFERENCE_KEYS_UNUSED), skipped with a warning."""
         specs = {s.name: s for s in param_specs()}
         cfg = Config()
         errors = []
-        for key, raw in values.items():
+        for key, raw in resolve_aliases(values, source).items():
             spec = specs.get(key)
             if spec is None:
                 why = reference_key_unused(key)
@@ -479,30 +561,76 @@ def _flatten(prefix: str, node: Any, out: Dict[str, Any]) -> None:
         out[prefix] = node
 
 
-def load_params_yaml(path, node_name: Optional[str] = None) -> Dict[str, Any]:
-    """Dotted parameters from a ROS 2 params file (`/**:` or `<node>:` -> `ros__parameters:` -> groups).
+def _yaml_loader():
+    """PyYAML's SafeLoader reading floats as YAML 1.2 and rcl do: `4e-06` (no '.' in the mantissa) is a
+    number, not the string YAML 1.1 makes of it (the reference configs write IMU noise that way)."""
+    import re
 
-    A file without `ros__parameters` (groups at the top level, like a ROS 1 config) is accepted too.
-    """
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                 re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+                                 list("-+0123456789."))
+    return Loader
+
+
+def read_yaml(path) -> Any:
+    """The document of a YAML file (numbers as `_yaml_loader` reads them); ConfigError when unreadable."""
     import yaml
 
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"parameter file not found: {p}")
     try:
-        doc = yaml.safe_load(p.read_text())
+        return yaml.load(p.read_text(), Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+
+
+def params_sections(doc: Any) -> Optional[Dict[str, Any]]:
+    """The `<node pattern>: {ros__parameters: ...}` sections of a ROS 2 params document, or None when it has
+    none (a ROS 1 layout: groups at the top level)."""
+    if not isinstance(doc, dict):
+        return None
+    found = {str(k): v for k, v in doc.items() if isinstance(v, dict) and "ros__parameters" in v}
+    return found or None
+
+
+def section_applies(section: str, node_fqn: str) -> bool:
+    """Whether a params-file section name (`/**`, `loglio2_odom`, `/robot1/loglio2_odom`, `/**/loglio2_odom`,
+    `*` wildcards) applies to the node with the fully qualified name `node_fqn` (rcl's matching rules)."""
+    import re
+
+    fqn = "/" + node_fqn.lstrip("/")
+    pat = "/" + section.strip().lstrip("/")
+    for p in {pat, pat.replace("/**/", "/")}:  # `/**/` also matches no namespace at all
+        rx = "".join(".*" if tok == "**" else "[^/]*" if tok == "*" else re.escape(tok)
+                     for tok in re.split(r"(\*\*|\*)", p))
+        if re.fullmatch(rx, fqn):
+            return True
+    return False
+
+
+def load_params_yaml(path, node_name: Optional[str] = None) -> Dict[str, Any]:
+    """Dotted parameters from a ROS 2 params file (`/**:` or `<node>:` -> `ros__parameters:` -> groups).
+
+    With `node_name`, only the sections that apply to it (`section_applies`) are read, else all of them.
+    A file without `ros__parameters` (groups at the top level, like a ROS 1 config) is accepted too.
+    """
+    p = Path(path)
+    doc = read_yaml(p)
     if doc is None:
         return {}
     if not isinstance(doc, dict):
         raise ConfigError(f"{p}: expected a mapping at the top level")
     params: Dict[str, Any] = {}
-    sections = [(k, v) for k, v in doc.items() if isinstance(v, dict) and "ros__parameters" in v]
+    sections = params_sections(doc)
     if sections:
-        for k, v in sections:
-            name = str(k).lstrip("/")
-            if k in ("/**", "**") or node_name is None or name == node_name or name.endswith("/" + node_name):
+        for k, v in sections.items():
+            if node_name is None or section_applies(k, node_name):
                 _flatten("", v["ros__parameters"] or {}, params)
     else:
         _flatten("", doc, params)
