@@ -180,14 +180,14 @@ def test_reference_and_unknown_parameters_are_logged_and_the_node_starts(ros_con
     monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real_get_logger(self)))
     p = tmp_path / "ref.yaml"
     p.write_text("/**:\n  ros__parameters:\n    mapping:\n      max_cov_points_size: 1000\n      voxel_sise: 2.0\n"
-                 "    pcd_save:\n      pcd_save_en: false\n")
+                 "    log:\n      enable: false\n")
     node = odom_node.OdomNode(context=ctx, cli_args=["--ros-args", "--params-file", str(p)])
     try:
         assert node.config.mapping.voxel_size == Config().mapping.voxel_size  # the typo did not reach it
     finally:
         node.destroy_node()
     unused = [w for w in warnings if "is not used by loglio2_ros" in w]
-    assert sorted(w.split("'")[1] for w in unused) == ["mapping.max_cov_points_size", "pcd_save.pcd_save_en"]
+    assert sorted(w.split("'")[1] for w in unused) == ["log.enable", "mapping.max_cov_points_size"]
     typo = [w for w in warnings if "unknown parameter 'mapping.voxel_sise'" in w]
     assert len(typo) == 1 and "did you mean 'mapping.voxel_size'" in typo[0] and typo[0].endswith("ignored")
 
@@ -384,6 +384,9 @@ class _Res:
         self.omega = np.asarray(omega, float)
         self.quat = so3.quat_from_matrix(self.R)
         self.cov6 = cov
+        self.status, self.degenerate = "ok", False
+        self.points_world = self.points_world_dense = np.zeros((0, 3), np.float32)
+        self.intensity_world = self.intensity_world_dense = np.zeros(0, np.float32)
 
 
 def test_odometry_message_frames_covariance_and_twist():

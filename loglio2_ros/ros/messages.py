@@ -142,12 +142,16 @@ def cloud_msg(points: np.ndarray, t: float, frame_id: str = "camera_init", inten
     return to_pointcloud2(arr, split_stamp(t), frame_id, PointCloud2, is_dense=True)
 
 
-def result_cloud_msg(res, dense: bool, frame_id: str = "camera_init"):
-    """/cloud_registered of a ScanResult: the dense or the downsampled registered cloud with its intensity
-    (x, y, z only when the result carries no intensity aligned with the points). None when it has no point."""
+def result_cloud_msg(res, dense: bool, frame_id: str = "camera_init", to_body: bool = False):
+    """cloud_registered of a ScanResult: the dense or the downsampled registered cloud with its intensity
+    (x, y, z only when the result carries no intensity aligned with the points). None when it has no point.
+    `to_body`: the same points in the body frame at the scan end, R^T (x - p) (cloud_registered_body)."""
     pts = res.points_world_dense if dense else res.points_world
     if pts is None or len(pts) == 0:
         return None
+    if to_body:
+        R = np.asarray(res.R, dtype=float).reshape(3, 3)
+        pts = ((np.asarray(pts, dtype=float) - np.asarray(res.p, dtype=float).reshape(1, 3)) @ R).astype(np.float32)
     inten = getattr(res, "intensity_world_dense" if dense else "intensity_world", None)
     if inten is not None and len(inten) != len(pts):
         inten = None
