@@ -68,3 +68,21 @@
       scan_queue_size: 5
       odom_frame: camera_init
       body_frame: body
+      base_frame: ""  # "" publishes the IMU (body) pose; e.g. base_link with base_extrinsic_T/R = the IMU in it
+      base_extrinsic_T: [0.0, 0.0, 0.0]
+      base_extrinsic_R: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+      base_extrinsic_from_tf: false
+      lidar_frame: ""  # "" takes the clouds' frame_id for the static body -> lidar transform
+      tf: true
+      invert_tf: false
+      scan_bodyframe_pub_en: true
+      map_en: true
+      map_rate: 0.2
+      map_voxel_size: 0.2
+      planes_full_period: 10.0
+      no_data_timeout: 5.0
+      diagnostics_rate: 1.0
+    pcd_save:
+      pcd_save_en: false
+      interval: -1
+      map_file_path: PCD/scans.pcd

@@ -638,7 +638,10 @@ def test_rviz_config_shows_the_node_outputs():
     doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "loglio2.rviz").read_text())
     vm = doc["Visualization Manager"]
     assert vm["Global Options"]["Fixed Frame"] == "camera_init"
-    topics = {d["Class"]: d["Topic"]["Value"] for d in vm["Displays"] if "Topic" in d}
-    assert topics == {"rviz_default_plugins/PointCloud2": "/cloud_registered",
-                      "rviz_default_plugins/MarkerArray": "/planes", "rviz_default_plugins/Path": "/path",
-                      "rviz_default_plugins/Odometry": "/Odometry"}
+    topics = {d["Topic"]["Value"]: d["Class"] for d in vm["Displays"] if "Topic" in d}
+    # relative names, as the node's: RViz launched in the node's namespace (launch/odom.launch.py) finds them
+    assert topics == {"cloud_registered": "rviz_default_plugins/PointCloud2",
+                      "Laser_map": "rviz_default_plugins/PointCloud2", "planes": "rviz_default_plugins/MarkerArray",
+                      "path": "rviz_default_plugins/Path", "Odometry": "rviz_default_plugins/Odometry"}
+    laser_map = next(d for d in vm["Displays"] if d.get("Topic", {}).get("Value") == "Laser_map")
+    assert laser_map["Topic"]["Durability Policy"] == "Transient Local"  # as the node publishes it

@@ -153,6 +153,8 @@ def _signal_when(args: list, exe: str, env: dict, marker: str, sig: int, settle:
 
 def test_colcon_install_layout_and_lookup(colcon_prefix, monkeypatch, tmp_path):
     assert (colcon_prefix / MARKER).is_file()
+    share = colcon_prefix / "share" / PKG
+    assert (share / "launch" / "odom.launch.py").is_file() and (share / "config" / "loglio2.rviz").is_file()
     # another prefix earlier on the path without the marker must be skipped, as ament does
     other = tmp_path / "other"
     (other / "share").mkdir(parents=True)
