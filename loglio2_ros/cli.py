@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any parameter, e.g. --set mapping.voxel_size=1.0 (repeatable)")
     p.add_argument("--record", help="(node replay) write the node's outputs into this bag (.mcap)")
+    p.add_argument("--save-map", dest="save_map", metavar="MAP.pcd",
+                   help="write the accumulated map (publish.map_voxel_size leaf, odom frame) as a binary PCD")
     p.add_argument("--rate", type=float, help="(node replay) paced replay at R x real time with /clock")
     p.add_argument("--domain-id", dest="domain_id", type=int,
                    help="(node replay) ROS domain id of the in-process graph (default: ROS_DOMAIN_ID or 0)")

@@ -137,9 +137,12 @@ def _pose_only(r: ScanResult) -> ScanResult:
     return r
 
 
-def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
-    """Feed a bag to a fresh pipeline; returns (pipeline, results, wall_s, duration_s, skipped)."""
+def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True, on_result=None):
+    """Feed a bag to a fresh pipeline; returns (pipeline, results, wall_s, duration_s, skipped).
+    `on_result(result)` sees each result with its points (the returned ones are pose-only)."""
     from loglio2_ros.io.bags import open_bag
+
+    keep = _pose_only if on_result is None else (lambda r: (on_result(r), _pose_only(r))[1])
 
     pipeline = Pipeline(cfg)
     results: List[ScanResult] = []
@@ -159,12 +162,12 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
         for kind, rec in records:
             if kind == "imu":
                 pipeline.add_imu(*rec)
-                results.extend(map(_pose_only, pipeline.poll()))
+                results.extend(map(keep, pipeline.poll()))
             else:
-                results.extend(map(_pose_only, pipeline.add_scan(rec)))
+                results.extend(map(keep, pipeline.add_scan(rec)))
                 if bar is not None:
                     bar.update(round(min(max(rec.stamp - start, 0.0), duration) - bar.n, 1))  # honours mininterval
-        results.extend(map(_pose_only, pipeline.flush()))
+        results.extend(map(keep, pipeline.flush()))
         wall = time.perf_counter() - t0
         if bar is not None:
             bar.close()
@@ -221,7 +224,13 @@ def run_offline(args) -> int:
         from loglio2_ros.io.bags import BagError
 
         raise BagError(f"no such bag: {args.bag}")
-    pipeline, results, wall, duration = run_pipeline_on_bag(args.bag, cfg, progress=not args.no_progress)
+    from loglio2_ros.ros.map_output import MapCloud  # ROS-free
+
+    map_cloud = MapCloud(cfg.publish.map_voxel_size) if getattr(args, "save_map", None) else None
+    pipeline, results, wall, duration = run_pipeline_on_bag(args.bag, cfg, progress=not args.no_progress,
+                                                            on_result=None if map_cloud is None else map_cloud.add_result)
+    if map_cloud is not None:
+        print("map: %d points written to %s" % map_cloud.save(args.save_map, cfg.publish.odom_frame)[::-1])
     return finish_run(args, pipeline, results, wall, duration)
 
 

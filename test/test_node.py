@@ -97,11 +97,12 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
         topics = reader.topics()
         tf = [reader._reader.deserialize(raw, typ) for _, _, raw, typ in reader.raw_messages(["/tf"])]
         n_clouds = sum(1 for _ in reader.raw_messages(["/cloud_registered"]))
+        n_maps = sum(1 for _ in reader.raw_messages(["/Laser_map"]))
     assert topics["/tf"] == "tf2_msgs/msg/TFMessage" and len(tf) == len(odo)
     tr = tf[-1].transforms[0]
     assert tr.header.frame_id == "camera_init" and tr.child_frame_id == "body"
     assert np.allclose([tr.transform.translation.x, tr.transform.translation.y], odo[-1][1][:2])
-    assert n_clouds == len(odo)
+    assert n_clouds == len(odo) and n_maps >= 1
     # the registered cloud carries intensity (RViz colours by it): float32 after x, y, z, within the input's range
     from sensor_msgs.msg import PointCloud2
 

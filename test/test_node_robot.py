@@ -530,3 +530,17 @@ def test_diagnostics_before_data_and_pcd_save_at_shutdown(ros_context, tmp_path)
         node.destroy_node()
     header, _, fields = read_pcd(path)
     assert int(header["POINTS"]) == 2 and np.allclose(fields["x"], [0.05, 5.0])
+
+
+def test_offline_replay_saves_the_map(sim_recording, tmp_path, capsys):
+    from loglio2_ros.cli import main
+
+    out = tmp_path / "offline_map.pcd"
+    assert main(["replay", sim_recording["bag"], "--offline", "--params", sim_recording["params"],
+                 "--save-map", str(out), "--no-progress"]) == 0
+    header, comments, f = read_pcd(out)
+    n = int(header["POINTS"])
+    assert f"map: {n} points written to {out}" in capsys.readouterr().out and n > 1000
+    assert "# frame_id camera_init" in comments
+    xyz = np.stack([f["x"], f["y"], f["z"]], 1)
+    assert np.isfinite(xyz).all() and np.unique(np.floor(xyz / 0.2), axis=0).shape[0] == n

@@ -23,6 +23,14 @@ def voxel_keys(points: np.ndarray, leaf: float) -> np.ndarray:
     return (idx[:, 0] << (2 * KEY_BITS)) | (idx[:, 1] << KEY_BITS) | idx[:, 2]
 
 
+def registered_points(res) -> Tuple[np.ndarray, np.ndarray]:
+    """(points, intensity) of a ScanResult: the dense registered cloud, else the downsampled one."""
+    for pts, inten in ((res.points_world_dense, res.intensity_world_dense), (res.points_world, res.intensity_world)):
+        if pts is not None and len(pts):
+            return pts, inten
+    return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+
+
 class MapCloud:
     """First point per voxel of `leaf` m over every scan added."""
 
@@ -65,6 +73,21 @@ class MapCloud:
             self._inten.append(inten[sel])
             self._n += int(sel.shape[0])
             return int(sel.shape[0])
+
+    def add_result(self, res) -> Tuple[np.ndarray, np.ndarray]:
+        """Add a ScanResult's registered points (the dense ones when it has them); returns (points, intensity)
+        added from (for pcd_save.interval chunks)."""
+        pts, inten = registered_points(res)
+        if len(pts):
+            self.add(pts, inten)
+        return pts, inten
+
+    def save(self, path, frame_id: str):
+        """The whole map as a binary PCD (io/pcd.py); returns (path, points)."""
+        from loglio2_ros.io.pcd import write_pcd
+
+        pts, inten = self.arrays()
+        return write_pcd(path, pts, inten, frame_id), int(len(pts))
 
     def arrays(self) -> Tuple[np.ndarray, np.ndarray]:
         """((N, 3) float32 points, (N,) float32 intensity) of the whole map (a copy)."""

@@ -571,15 +571,10 @@ class OdomNode(Node):
         self._count("results_published")
 
     def _accumulate_map(self, res) -> None:
-        """The registered points (dense when there are) into the map cloud and the pcd_save.interval chunk."""
-        pts, inten = res.points_world_dense, res.intensity_world_dense
-        if pts is None or len(pts) == 0:
-            pts, inten = res.points_world, res.intensity_world
-        if pts is None or len(pts) == 0:
-            return
-        self.map_cloud.add(pts, inten)
+        """The registered points into the map cloud and the pcd_save.interval chunk."""
+        pts, inten = self.map_cloud.add_result(res)
         interval = self.config.pcd_save.interval
-        if self.config.pcd_save.pcd_save_en and interval > 0:
+        if len(pts) and self.config.pcd_save.pcd_save_en and interval > 0:
             self.scan_chunks.add(pts, inten)
             if self.scan_chunks.scans >= interval:
                 self._chunks_written += 1
@@ -625,9 +620,7 @@ class OdomNode(Node):
     # ------------------------------------------------------------------ map_save, diagnostics, watchdog
     def save_map(self, path: Optional[str] = None) -> Tuple[Path, int]:
         """Write the accumulated map (odom frame) as a binary PCD; returns (path, points)."""
-        pts, inten = self.map_cloud.arrays()
-        out = write_pcd(path or self.config.pcd_save.map_file_path, pts, inten, self.odom_frame)
-        return out, int(len(pts))
+        return self.map_cloud.save(path or self.config.pcd_save.map_file_path, self.odom_frame)
 
     def _on_map_save(self, request, response):
         try:

@@ -1,7 +1,8 @@
 """Replay a recording into the real ROS 2 node (`loglio2 replay BAG` without `--offline`), paper §VI end to end.
 
 In one process: an `OdomNode` and a driver node that publishes the bag's raw CDR with rclpy publishers and
-collects /Odometry (and, with `--record`, /path, /planes, /cloud_registered and TF) from the topics.
+collects /Odometry (and, with `--record`, /path, /planes, /cloud_registered, /Laser_map and TF) from the topics;
+`--save-map` writes the node's accumulated map as a PCD at the end.
 
 Flow control without `--rate`: the IMU up to a scan's end is published (and received by the node) before
 the scan, and the next scan goes out only once the node has handled the previous one, so no scan is lost.
@@ -29,6 +30,7 @@ RECORD_TOPICS = {
     "/path": "nav_msgs/msg/Path",
     "/planes": "visualization_msgs/msg/MarkerArray",
     "/cloud_registered": "sensor_msgs/msg/PointCloud2",
+    "/Laser_map": "sensor_msgs/msg/PointCloud2",
     "/tf": "tf2_msgs/msg/TFMessage",
 }
 HANDLE_TIMEOUT_S = 120.0  # a scan the node has not handled after this long (first-scan JIT included) is reported
@@ -114,6 +116,8 @@ class NodeReplay:
                                                 in_qos, raw=True)
                 self.driver.create_subscription(PointCloud2, "/cloud_registered",
                                                 lambda raw: self._rec("/cloud_registered", raw), in_qos, raw=True)
+                self.driver.create_subscription(PointCloud2, "/Laser_map",
+                                                lambda raw: self._rec("/Laser_map", raw), in_qos, raw=True)
             self.executor = SingleThreadedExecutor(context=self.ctx)
             self.executor.add_node(self.node)
             self.executor.add_node(self.driver)
@@ -376,6 +380,8 @@ def run_node_replay(args) -> int:
             skipped = int(getattr(reader, "skipped", 0))
             node = rp.node
             node.stop()
+            if getattr(args, "save_map", None):
+                print("map: %d points written to %s" % node.save_map(args.save_map)[::-1])
             drops = rp.drop_counts()
             extra = {"runner": "node", "rate": rate, "replay": {**drops, **rp.stats}, "node_counters":
                      {k: int(v) for k, v in sorted(node.counters.items())}}
