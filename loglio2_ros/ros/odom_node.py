@@ -319,7 +319,7 @@ class OdomNode(Node):
                                         pub.scan_publish_en and pub.scan_bodyframe_pub_en)
         self.pub_planes = publisher(MarkerArray, "planes", OUT_QOS, pub.pub_voxel_map)
         self.pub_map = publisher(PointCloud2, "Laser_map", LATCHED_QOS, pub.map_en)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUT_QOS)
+        self.pub_diag = publisher(DiagnosticArray, "/diagnostics", OUT_QOS)
         self.plane_markers = PlaneMarkers(max_layer=pub.publish_max_voxel_layer, frame_id=self.odom_frame)
         self._sync_marker_counters()
         self.path_msg = Path()
@@ -344,7 +344,8 @@ class OdomNode(Node):
                 self.get_logger().warning(
                     f"parameter '{name}' matches no topic and policy of this node: ignored (the form is "
                     "qos_overrides./<topic>.<publisher|subscription>.<reliability|durability|history|depth>, "
-                    f"topics: {', '.join(sorted(n for n, _ in self.get_topic_names_and_types() if n))})")
+                    "topics: " + ", ".join(sorted({e.topic_name for e in (*self.publishers, *self.subscriptions)}))
+                    + ")")
 
     def _send_lidar_static(self) -> None:
         pub = self.config.publish
