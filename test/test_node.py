@@ -97,11 +97,12 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
         topics = reader.topics()
         tf = [reader._reader.deserialize(raw, typ) for _, _, raw, typ in reader.raw_messages(["/tf"])]
         n_clouds = sum(1 for _ in reader.raw_messages(["/cloud_registered"]))
+        n_maps = sum(1 for _ in reader.raw_messages(["/Laser_map"]))
     assert topics["/tf"] == "tf2_msgs/msg/TFMessage" and len(tf) == len(odo)
     tr = tf[-1].transforms[0]
     assert tr.header.frame_id == "camera_init" and tr.child_frame_id == "body"
     assert np.allclose([tr.transform.translation.x, tr.transform.translation.y], odo[-1][1][:2])
-    assert n_clouds == len(odo)
+    assert n_clouds == len(odo) and n_maps >= 1
     # the registered cloud carries intensity (RViz colours by it): float32 after x, y, z, within the input's range
     from sensor_msgs.msg import PointCloud2
 
@@ -180,14 +181,14 @@ def test_reference_and_unknown_parameters_are_logged_and_the_node_starts(ros_con
     monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real_get_logger(self)))
     p = tmp_path / "ref.yaml"
     p.write_text("/**:\n  ros__parameters:\n    mapping:\n      max_cov_points_size: 1000\n      voxel_sise: 2.0\n"
-                 "    pcd_save:\n      pcd_save_en: false\n")
+                 "    log:\n      enable: false\n")
     node = odom_node.OdomNode(context=ctx, cli_args=["--ros-args", "--params-file", str(p)])
     try:
         assert node.config.mapping.voxel_size == Config().mapping.voxel_size  # the typo did not reach it
     finally:
         node.destroy_node()
     unused = [w for w in warnings if "is not used by loglio2_ros" in w]
-    assert sorted(w.split("'")[1] for w in unused) == ["mapping.max_cov_points_size", "pcd_save.pcd_save_en"]
+    assert sorted(w.split("'")[1] for w in unused) == ["log.enable", "mapping.max_cov_points_size"]
     typo = [w for w in warnings if "unknown parameter 'mapping.voxel_sise'" in w]
     assert len(typo) == 1 and "did you mean 'mapping.voxel_size'" in typo[0] and typo[0].endswith("ignored")
 
@@ -384,6 +385,9 @@ class _Res:
         self.omega = np.asarray(omega, float)
         self.quat = so3.quat_from_matrix(self.R)
         self.cov6 = cov
+        self.status, self.degenerate = "ok", False
+        self.points_world = self.points_world_dense = np.zeros((0, 3), np.float32)
+        self.intensity_world = self.intensity_world_dense = np.zeros(0, np.float32)
 
 
 def test_odometry_message_frames_covariance_and_twist():
@@ -635,7 +639,10 @@ def test_rviz_config_shows_the_node_outputs():
     doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "loglio2.rviz").read_text())
     vm = doc["Visualization Manager"]
     assert vm["Global Options"]["Fixed Frame"] == "camera_init"
-    topics = {d["Class"]: d["Topic"]["Value"] for d in vm["Displays"] if "Topic" in d}
-    assert topics == {"rviz_default_plugins/PointCloud2": "/cloud_registered",
-                      "rviz_default_plugins/MarkerArray": "/planes", "rviz_default_plugins/Path": "/path",
-                      "rviz_default_plugins/Odometry": "/Odometry"}
+    topics = {d["Topic"]["Value"]: d["Class"] for d in vm["Displays"] if "Topic" in d}
+    # relative names, as the node's: RViz launched in the node's namespace (launch/odom.launch.py) finds them
+    assert topics == {"cloud_registered": "rviz_default_plugins/PointCloud2",
+                      "Laser_map": "rviz_default_plugins/PointCloud2", "planes": "rviz_default_plugins/MarkerArray",
+                      "path": "rviz_default_plugins/Path", "Odometry": "rviz_default_plugins/Odometry"}
+    laser_map = next(d for d in vm["Displays"] if d.get("Topic", {}).get("Value") == "Laser_map")
+    assert laser_map["Topic"]["Durability Policy"] == "Transient Local"  # as the node publishes it
