@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from loglio2_ros.core.measurements import Scan
-from loglio2_ros.core.preprocess import preprocess, rings_from_elevation, voxel_downsample
+from loglio2_ros.core.preprocess import preprocess, voxel_downsample
+from loglio2_ros.core.scan_layout import rings_from_elevation
 from loglio2_ros.core.ring_fals import estimate_normals
 
 HDL32 = np.linspace(-30.67, 10.67, 32)
@@ -100,10 +101,12 @@ def test_counters_exact_on_crafted_scan():
 
 def test_no_time_no_ring_and_empty():
     pts, ring, t = room_scan(seed=3)
-    with_ring = preprocess(Scan(0.0, pts, ring=ring.astype(np.int16)), 1.0, 1, 32, 360)
-    out = preprocess(Scan(0.0, pts), blind=1.0, point_filter_num=1, n_rings=32, n_cols=360)
+    with_ring = preprocess(Scan(0.0, pts, ring=ring.astype(np.int16)), 1.0, 1, 32, 360, time_from_azimuth=False)
+    out = preprocess(Scan(0.0, pts), blind=1.0, point_filter_num=1, n_rings=32, n_cols=360,
+                     time_from_azimuth=False)
     assert not out.has_time and np.all(out.times == 0.0) and out.scan_duration == 0.0
     assert out.counters["derived_rings"] == 1 and with_ring.counters["derived_rings"] == 0
+    assert out.counters["no_time_scans"] == 1 and out.counters["derived_times"] == 0
     # derived rings are the true rings here, so the normals are the same
     np.testing.assert_array_equal(out.ring, with_ring.ring)
     np.testing.assert_array_equal(out.normals, with_ring.normals)

@@ -14,16 +14,17 @@ from numba import njit
 
 from .measurements import Scan
 from .ring_fals import estimate_normals
+from .scan_layout import recover_rings, times_from_azimuth
 
 logger = logging.getLogger(__name__)
 
 _warned = set()
 
 
-def _warn_once(key, msg, *args):
+def _warn_once(key, msg, *args, level=logging.WARNING):
     if key not in _warned:
         _warned.add(key)
-        logger.warning(msg, *args)
+        logger.log(level, msg, *args)
 
 
 @dataclass
@@ -36,12 +37,15 @@ class PreprocessedScan:
     intensity:     (M,) float32 (zeros when the cloud has none).
     ring:          (M,) int64 range-image row of each point (-1 where the ring was out of range).
     scan_duration: last point time in s (over all finite points), the scan end is stamp + this.
-    has_time:      False when the cloud had no per-point time (times are all 0: no undistortion).
+    has_time:      False when there are no per-point times (times are all 0: no undistortion): no time field
+                   and none recovered, or the cloud is deskewed.
     stamp_shift:   seconds to add to `scan.stamp`: negative when the header stamp was at the scan
                    end (offsets were <= 0) and the offsets were shifted so the earliest is 0.
     counters:      nan_points, bad_ring_points, blind_points, far_points, filtered_points
                    (removed by point_filter_num), no_normal_points (kept points without a normal),
-                   kept, derived_rings (1 if rings were derived from elevation), stamp_shift (s).
+                   normal_points (kept points with one), kept, derived_rings (1 if rings were recovered),
+                   derived_times (1 if times were recovered from the azimuth), no_time_scans (1 if the scan
+                   has no per-point times although it needs them), stamp_shift (s).
     """
 
     points: np.ndarray
@@ -58,57 +62,17 @@ class PreprocessedScan:
         return int(self.points.shape[0])
 
 
-def rings_from_elevation(points, n_rings, min_gap_frac=0.15):
-    """Ring index (0 = lowest beam) of every point of a spinning LiDAR without a ring field.
-
-    The elevations atan2(z, hypot(x, y)) of a spinning LiDAR form one tight cluster per beam.
-    The sorted elevations are cut at every gap wider than `min_gap_frac` of the mean beam
-    spacing (span / (n_rings - 1)); if that gives more than n_rings clusters (noise, outliers) only
-    the n_rings - 1 widest gaps are kept. The clusters are numbered from the bottom, so image rows
-    stay adjacent even when some beams returned nothing (those rows then stay empty at the top).
-    Non-finite points get -1. Works for non-uniform beam spacings as long as each beam's
-    elevations spread less than the gap to its neighbours.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    n_rings = int(n_rings)
-    if n_rings < 1:
-        raise ValueError(f"n_rings must be >= 1, got {n_rings}")
-    out = np.full(pts.shape[0], -1, dtype=np.int64)
-    ok = np.all(np.isfinite(pts), axis=1) & (np.einsum("ij,ij->i", pts, pts) > 0.0)
-    if not ok.any():
-        return out
-    p = pts[ok]
-    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    if n_rings == 1:
-        out[ok] = 0
-        return out
-    s = np.sort(el)
-    gaps = np.diff(s)
-    span = s[-1] - s[0]
-    if span <= 0.0 or gaps.size == 0:
-        out[ok] = 0
-        return out
-    thr = min_gap_frac * span / (n_rings - 1)
-    cut = np.nonzero(gaps > thr)[0]
-    if cut.size > n_rings - 1:
-        widest = np.argsort(gaps[cut], kind="stable")[::-1][: n_rings - 1]
-        cut = np.sort(cut[widest])
-    if cut.size < n_rings - 1:
-        logger.debug("rings_from_elevation: %d elevation clusters for %d rings", cut.size + 1, n_rings)
-    bounds = 0.5 * (s[cut] + s[cut + 1])  # mid-gap boundaries, ascending
-    lab = np.searchsorted(bounds, el, side="right").astype(np.int64)
-    out[ok] = lab
-    return out
-
-
 def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_normals=True,
-               max_range=math.inf, fals_window=3, fals_median=5) -> PreprocessedScan:
+               max_range=math.inf, fals_window=3, fals_median=5, *, scan_rate=10.0, deskewed=False,
+               time_from_azimuth=True, ring_recovery="auto") -> PreprocessedScan:
     """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
 
-    Order: drop non-finite points (and non-finite times) -> Ring FALS on all finite points (when
-    `compute_normals`; rings come from the cloud or, if absent, from the elevations) -> shift the
-    offsets if the header stamp was at the scan end -> drop points closer than `blind` or farther
-    than `max_range` -> keep every `point_filter_num`-th point of each ring -> sort by time.
+    Order: rings from the cloud or, if absent, recovered (`scan_layout.recover_rings(ring_recovery)`) ->
+    per-point times from the cloud or, if absent and `time_from_azimuth`, from the azimuth at `scan_rate`
+    (`scan_layout.times_from_azimuth`; none when `deskewed`) -> drop non-finite points (and non-finite
+    times) -> Ring FALS on all finite points (when `compute_normals`) -> shift the offsets if the header
+    stamp was at the scan end -> drop points closer than `blind` or farther than `max_range` -> keep every
+    `point_filter_num`-th point of each ring -> sort by time.
     Points without a normal are kept (and counted); the reference drops them.
     """
     pts = np.ascontiguousarray(scan.points, dtype=np.float64)
@@ -129,8 +93,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         raise ValueError(f"max_range must exceed blind ({blind}), got {max_range}")
     n = pts.shape[0]
     counters = {"input_points": n, "nan_points": 0, "bad_ring_points": 0, "blind_points": 0,
-                "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "kept": 0,
-                "derived_rings": 0, "stamp_shift": 0.0}
+                "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "normal_points": 0, "kept": 0,
+                "derived_rings": 0, "derived_times": 0, "no_time_scans": 0, "stamp_shift": 0.0}
 
     def _field(a, name, dtype):
         if a is None:
@@ -145,11 +109,28 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     inten = _field(scan.intensity, "intensity", np.float32)
 
     if ring_ is None:
-        ring = rings_from_elevation(pts, n_rings)
-        counters["derived_rings"] = 1  # the caller warns once (as for a missing time field)
+        ring, how = recover_rings(pts, n_rings, ring_recovery)
+        counters["derived_rings"] = 1
+        _warn_once("ring_" + how, "cloud has no ring field: rings recovered from the %s",
+                   "point order (organised cloud)" if how == "order" else "elevation angles (histogram clusters)",
+                   level=logging.INFO)
     else:
         ring = ring_.copy()
+    if deskewed:
+        time_ = None  # motion-compensated to the stamp: all points at offset 0
+    elif time_ is None and time_from_azimuth and n:
+        time_, info = times_from_azimuth(pts, ring, n_rings, scan_rate)
+        if time_ is None:
+            _warn_once("azimuth_time", "cloud has no time field and its point order is not a sweep (%s): "
+                                       "no per-point times", info["reason"])
+        else:
+            counters["derived_times"] = 1
+            _warn_once("azimuth_time_ok", "cloud has no time field: per-point times from the azimuth at %.1f Hz "
+                                          "(rotation %s, start %.1f deg)", float(scan_rate),
+                       "clockwise" if info["direction"] < 0 else "counter-clockwise", info["start_deg"],
+                       level=logging.INFO)
     has_time = time_ is not None
+    counters["no_time_scans"] = int(not has_time and not deskewed)
     sel = np.empty(n, dtype=np.int64)
     max2 = float(max_range) ** 2 if math.isfinite(float(max_range)) else math.inf
     # one pass: non-finite -> ring -1; bad ring -> ring -1; blind / far; every k-th per ring
@@ -186,6 +167,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     else:
         normals = np.full((n_sel, 3), np.nan)
     counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))
+    counters["normal_points"] = int(n_sel) - counters["no_normal_points"]
     counters["kept"] = int(n_sel)
     return PreprocessedScan(points=out_p, times=t, normals=normals, intensity=out_int,
                             ring=out_ring, scan_duration=scan_duration, has_time=has_time,

@@ -1,0 +1,363 @@
+"""Recovery of a spinning LiDAR's scan layout when the cloud lacks fields (paper §VI-A needs both).
+
+- Rings (range-image rows for Ring FALS): from the point order of an organised cloud (N = rings x columns,
+  row-major as Ouster / organised drivers publish it, or column-major as a Velodyne firing sequence),
+  accepted only when every row's elevations cluster; or of a cloud ordered ring by ring with the invalid
+  returns left out (a row ends where the azimuth falls back by half a turn); otherwise by clustering the
+  elevation angles
+  atan2(z, hypot(x, y)) with a 1-D histogram: one peak per beam, boundaries at the valleys between peaks,
+  so unevenly spaced heads (HDL-64E-like) keep one row per laser.
+- Per-point times: from the azimuth and the scan rate (as FAST-LIO does for clouds without a time field),
+  t = phase / (2 pi scan_rate), the phase measured in the rotation direction from the azimuth of the first
+  point of the cloud. The rotation direction is read from the cloud order (consecutive points of one ring);
+  each ring's phase is unwrapped along its own point order, so a sweep a little over 360 deg keeps
+  increasing times. A cloud whose order is not a sweep (shuffled points, a non-repetitive scanner) is
+  refused (None), never given made-up times.
+"""
+import math
+
+import numpy as np
+from numba import njit
+
+_TWO_PI = 2.0 * math.pi
+_ORDER_INLIERS = 0.9  # fraction of a cloud's points that must sit in their row's elevation cluster
+_JITTER = math.radians(2.0)  # backward azimuth steps within one ring up to this are noise, not a new turn
+_START_SLACK = math.radians(10.0)  # a ring's first point up to this behind the start belongs to the start
+_MAX_BACKWARD = 0.05  # fraction of larger backward steps above which the order is not a sweep
+
+
+def _elevations(points):
+    """(elevation (N,), valid (N,)): finite points away from the origin (organised clouds hold zeros)."""
+    p = np.asarray(points, dtype=np.float64)
+    ok = np.isfinite(p).all(axis=1)
+    h = np.hypot(p[:, 0], p[:, 1])
+    ok &= (h * h + p[:, 2] * p[:, 2]) > 1e-6
+    el = np.full(p.shape[0], np.nan)
+    el[ok] = np.arctan2(p[ok, 2], h[ok])
+    return el, ok
+
+
+def _rank_rows(row, el, ok, n_rows, strict=True):
+    """Ring of every point: its row renumbered by the row's median elevation (0 = lowest), or None
+    when two rows share a median or (strict) the rows do not each form one elevation cluster."""
+    r = row[ok]
+    e = el[ok]
+    if r.size == 0:
+        return None
+    order = np.lexsort((e, r))
+    rs, es = r[order], e[order]
+    starts = np.searchsorted(rs, np.arange(n_rows))
+    ends = np.searchsorted(rs, np.arange(n_rows), side="right")
+    cnt = ends - starts
+    has = cnt > 0
+    med = np.full(n_rows, np.nan)
+    idx = np.nonzero(has)[0]
+    med[idx] = es[starts[idx] + (cnt[idx] - 1) // 2]
+    m = med[idx]
+    srt = np.sort(m)
+    gaps = np.diff(srt)
+    if idx.size < 2 or not (gaps > 0).all():
+        return None
+    # half the spacing to the nearer neighbouring row, per row
+    pos = np.searchsorted(srt, m)
+    lo = np.where(pos > 0, srt[np.maximum(pos - 1, 0)], -np.inf)
+    hi = np.where(pos < srt.size - 1, srt[np.minimum(pos + 1, srt.size - 1)], np.inf)
+    half = 0.5 * np.minimum(m - lo, hi - m)
+    tol = np.full(n_rows, np.nan)
+    tol[idx] = half
+    inl = np.abs(e - med[r]) < tol[r]
+    if strict and np.count_nonzero(inl) < _ORDER_INLIERS * r.size:
+        return None
+    rank = np.full(n_rows, -1, dtype=np.int64)
+    rank[idx[np.argsort(m)]] = np.arange(idx.size)
+    out = np.full(row.shape[0], -1, dtype=np.int64)
+    out[ok] = rank[r]
+    return out
+
+
+def rings_from_order(points, n_rings):
+    """Rings from the point order of an organised cloud of N = n_rings x W points, or None.
+
+    Tries row-major (row = i // W) and column-major (row = i % n_rings); a layout is accepted when at
+    least 90 % of the valid points lie within half the spacing to the neighbouring row of their row's
+    median elevation. Rows are renumbered by median elevation, 0 = lowest (the order of a Velodyne's
+    firing sequence or of Ouster's top-first rows does not matter). Invalid points get -1.
+    """
+    n_rings = int(n_rings)
+    n = int(np.asarray(points).shape[0])
+    if n_rings < 2 or n == 0 or n % n_rings:
+        return None
+    el, ok = _elevations(points)
+    i = np.arange(n, dtype=np.int64)
+    for row in (i // (n // n_rings), i % n_rings):
+        out = _rank_rows(row, el, ok, n_rings)
+        if out is not None:
+            return out
+    return None
+
+
+@njit(cache=True, nogil=True)
+def _sweep_rows(points, row, phase):
+    """Rows of a cloud ordered ring by ring (each ring one sweep): a new row starts where the azimuth phase,
+    measured from the first valid point in the direction of the median step, falls back by more than half a
+    turn. row[i] = -1 and phase[i] = NaN for invalid points. Returns the number of rows."""
+    n = points.shape[0]
+    az = np.empty(n)
+    steps = np.empty(n)
+    k = 0
+    prev = np.nan
+    for i in range(n):
+        x = points[i, 0]
+        y = points[i, 1]
+        z = points[i, 2]
+        r2 = x * x + y * y + z * z
+        if not (np.isfinite(r2) and r2 > 1e-6 and x * x + y * y > 0.0):
+            az[i] = np.nan
+            continue
+        a = math.atan2(y, x)
+        az[i] = a
+        if np.isfinite(prev):
+            d = a - prev
+            d -= _TWO_PI * math.floor((d + math.pi) / _TWO_PI)
+            steps[k] = d
+            k += 1
+        prev = a
+    if k < 16:
+        return 0
+    med = np.median(steps[:k])
+    if med == 0.0:
+        return 0
+    sign = 1.0 if med > 0.0 else -1.0
+    n_rows = 0
+    a0 = np.nan
+    last = 0.0
+    for i in range(n):
+        a = az[i]
+        if not np.isfinite(a):
+            row[i] = -1
+            phase[i] = np.nan
+            continue
+        if not np.isfinite(a0):
+            a0 = a
+            n_rows = 1
+            last = 0.0
+        p = sign * (a - a0)
+        p -= _TWO_PI * math.floor(p / _TWO_PI)  # in [0, 2 pi)
+        if p < last - math.pi:
+            n_rows += 1
+        row[i] = n_rows - 1
+        phase[i] = p
+        last = p
+    return n_rows
+
+
+def rings_from_sweeps(points, n_rings):
+    """Rings of a cloud ordered ring by ring without being organised (dropped returns left out, as KITTI-like
+    clouds and drivers that publish laser by laser do), or None.
+
+    Rows end where the azimuth falls back by half a turn (`_sweep_rows`); accepted when there are at most
+    n_rings rows and 90 % of the valid points lie in rows sweeping at least half a turn; rows are numbered
+    by their median elevation. Unlike elevation clustering this holds when the elevation seen from the
+    frame origin changes with range (lasers offset from the origin), so the rows' elevations are not checked
+    to cluster.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    row = np.empty(n, dtype=np.int64)
+    phase = np.empty(n)
+    n_rows = _sweep_rows(pts, row, phase)
+    if n_rows < 2 or n_rows > int(n_rings):
+        return None
+    ok = row >= 0
+    r, p = row[ok], phase[ok]
+    lo = np.full(n_rows, np.inf)
+    hi = np.full(n_rows, -np.inf)
+    np.minimum.at(lo, r, p)
+    np.maximum.at(hi, r, p)
+    if np.count_nonzero((hi - lo)[r] >= math.pi) < _ORDER_INLIERS * r.size:
+        return None
+    el, _ = _elevations(pts)
+    return _rank_rows(row, el, ok, n_rows, strict=False)
+
+
+def rings_from_elevation(points, n_rings, bins_per_spacing=16):
+    """Ring index (0 = lowest beam) by clustering the elevations of a spinning LiDAR's points.
+
+    A histogram of the elevations with `bins_per_spacing` bins per mean beam spacing (span / (n_rings - 1)),
+    smoothed by a 3-bin box, has one peak per beam; the n_rings highest local maxima at least a quarter of
+    the mean spacing apart are the beams, and each cluster ends at the lowest bin between two peaks. Beams
+    may be spaced unevenly (a third of the mean spacing apart still separates). Fewer visible beams give
+    fewer rows, numbered from the bottom. Non-finite points and points at the origin get -1.
+    """
+    n_rings = int(n_rings)
+    if n_rings < 1:
+        raise ValueError(f"n_rings must be >= 1, got {n_rings}")
+    el, ok = _elevations(points)
+    out = np.full(el.shape[0], -1, dtype=np.int64)
+    if not ok.any():
+        return out
+    e = el[ok]
+    lo, hi = float(e.min()), float(e.max())
+    if n_rings == 1 or not (hi > lo):
+        out[ok] = 0
+        return out
+    width = (hi - lo) / (n_rings - 1) / float(bins_per_spacing)
+    nb = int((hi - lo) / width) + 3
+    b = np.minimum(((e - lo) / width).astype(np.int64) + 1, nb - 2)
+    h = np.bincount(b, minlength=nb).astype(np.float64)
+    s = h.copy()
+    s[1:-1] = h[:-2] + h[1:-1] + h[2:]
+    bounds = _valley_bounds(s, n_rings, max(1, bins_per_spacing // 4))
+    out[ok] = np.searchsorted(bounds, b, side="right")
+    return out
+
+
+def _valley_bounds(s, n_peaks, min_sep):
+    """First bins of clusters 1.. of the smoothed histogram s: at the minimum between the n_peaks highest
+    local maxima that are at least min_sep bins apart."""
+    inner = s[1:-1]
+    peak = np.nonzero((inner > 0) & (inner >= s[:-2]) & (inner > s[2:]))[0] + 1
+    chosen = []
+    taken = np.zeros(s.shape[0], dtype=bool)
+    for p in peak[np.argsort(-s[peak], kind="stable")]:
+        if len(chosen) == n_peaks:
+            break
+        if taken[max(0, p - min_sep + 1):p + min_sep].any():
+            continue
+        chosen.append(p)
+        taken[p] = True
+    chosen.sort()
+    bounds = []
+    for a, c in zip(chosen[:-1], chosen[1:]):
+        seg = s[a:c + 1]
+        m = np.nonzero(seg == seg.min())[0]
+        bounds.append(a + int(m[(m.size - 1) // 2]))  # middle of the lowest run
+    return np.asarray(bounds, dtype=np.int64)
+
+
+def recover_rings(points, n_rings, method="auto"):
+    """(ring (N,) int64, how): rings of a cloud without a ring field.
+
+    method: "auto" (the point order when it checks out: `rings_from_order`, then `rings_from_sweeps`; else
+    elevation clustering), "order" (the same), "elevation". how is "order" or "elevation", whichever was used.
+    """
+    if method not in ("auto", "order", "elevation"):
+        raise ValueError(f"unknown ring recovery method {method!r}; use auto, order or elevation")
+    if method != "elevation":
+        ring = rings_from_order(points, n_rings)
+        if ring is None:
+            ring = rings_from_sweeps(points, n_rings)
+        if ring is not None:
+            return ring, "order"
+    return rings_from_elevation(points, n_rings), "elevation"
+
+
+@njit(cache=True, nogil=True)
+def _azimuth_steps(points, ring, n_rings):
+    """Azimuth of every valid point (NaN otherwise), the wrapped steps between consecutive points of
+    the same ring in cloud order ((K,) in (-pi, pi]) and the first point of each ring (-1: none)."""
+    n = points.shape[0]
+    az = np.empty(n)
+    last = np.full(n_rings, -1, dtype=np.int64)
+    first = np.full(n_rings, -1, dtype=np.int64)
+    steps = np.empty(n)
+    k = 0
+    for i in range(n):
+        x = points[i, 0]
+        y = points[i, 1]
+        z = points[i, 2]
+        g = ring[i]
+        r2 = x * x + y * y + z * z
+        if not (np.isfinite(r2) and r2 > 1e-6 and x * x + y * y > 0.0) or g < 0 or g >= n_rings:
+            az[i] = np.nan
+            continue
+        a = math.atan2(y, x)
+        az[i] = a
+        j = last[g]
+        if j >= 0:
+            d = a - az[j]
+            if d > math.pi:
+                d -= _TWO_PI
+            elif d <= -math.pi:
+                d += _TWO_PI
+            steps[k] = d
+            k += 1
+        else:
+            first[g] = i
+        last[g] = i
+    return az, steps[:k], first
+
+
+@njit(cache=True, nogil=True)
+def _unwrap_phase(az, ring, n_rings, sign, a0, slack, jitter, out):
+    """out[i] = the phase of point i from a0 in the rotation direction (sign), unwrapped along each ring's
+    point order; a ring's first point starts in [-slack, 2 pi - slack). Invalid points (NaN azimuth): 0.
+    Returns the number of backward steps larger than the jitter (each taken as a new turn)."""
+    n = az.shape[0]
+    prev = np.full(n_rings, np.nan)
+    phase = np.zeros(n_rings)
+    n_back = 0
+    for i in range(n):
+        a = az[i]
+        if not np.isfinite(a):
+            out[i] = 0.0
+            continue
+        g = ring[i]
+        if np.isfinite(prev[g]):
+            d = sign * (a - prev[g])
+            if d - _TWO_PI * math.floor((d + math.pi) / _TWO_PI) < -jitter:  # wrapped to [-pi, pi)
+                n_back += 1
+            d -= _TWO_PI * math.floor((d + jitter) / _TWO_PI)  # in [-jitter, 2 pi - jitter)
+            phase[g] += d
+        else:
+            d = sign * (a - a0)
+            phase[g] = d - _TWO_PI * math.floor((d + slack) / _TWO_PI)
+        prev[g] = a
+        out[i] = phase[g]
+    return n_back
+
+
+def times_from_azimuth(points, ring, n_rings, scan_rate, jitter=_JITTER):
+    """(times (N,) s from the first point's firing, info) for a spinning LiDAR's cloud without a time field,
+    or (None, info) when the cloud order is not a sweep.
+
+    ring: (N,) rows in [0, n_rings) (-1 / out of range: time 0). The rotation direction is the sign of the
+    median azimuth step between consecutive points of one ring; the start is the first valid point's azimuth.
+    Phases below 0 (points a little behind the start) are clamped to 0. info: direction (+1 counter-clockwise
+    seen from above, -1 clockwise), start_deg, sweep_deg (the largest phase), backward (steps against the
+    rotation larger than `jitter`), reason (why None).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    rg = np.ascontiguousarray(ring, dtype=np.int64)
+    n_rings = int(n_rings)
+    scan_rate = float(scan_rate)
+    if not scan_rate > 0.0:
+        raise ValueError(f"scan_rate must be > 0, got {scan_rate}")
+    az, steps, first = _azimuth_steps(pts, rg, n_rings)
+    info = {"direction": 0, "start_deg": float("nan"), "sweep_deg": 0.0, "backward": 0, "reason": ""}
+    small = steps[np.abs(steps) < math.radians(10.0)]
+    if small.size < 16:
+        info["reason"] = "too few consecutive points of one ring"
+        return None, info
+    med = float(np.median(small))
+    if med == 0.0:
+        info["reason"] = "the azimuth does not advance along the point order"
+        return None, info
+    sign = 1.0 if med > 0.0 else -1.0
+    # the start: the earliest first azimuth of the rings (the beams may be staggered in azimuth, and a ring's
+    # first return may come late), ignoring rings that start more than 45 deg before the median one
+    fa = az[first[first >= 0]]
+    a_first = float(az[first[first >= 0].min()])
+    rel = sign * (fa - a_first)
+    rel -= _TWO_PI * np.floor((rel + math.pi) / _TWO_PI)
+    a0 = a_first + sign * float(rel[rel >= np.median(rel) - math.pi / 4].min())
+    out = np.empty(pts.shape[0])
+    n_back = _unwrap_phase(az, rg, n_rings, sign, a0, _START_SLACK, float(jitter), out)
+    sweep = float(out.max())
+    info.update(direction=int(sign), start_deg=math.degrees(a0), sweep_deg=math.degrees(sweep),
+                backward=int(n_back))
+    if n_back > _MAX_BACKWARD * steps.size or sweep > 1.5 * _TWO_PI:
+        info["reason"] = "the point order is not one sweep (azimuth steps back or turns more than 1.5 times)"
+        return None, info
+    np.maximum(out, 0.0, out=out)
+    return out / (_TWO_PI * scan_rate), info
