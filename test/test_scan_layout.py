@@ -95,7 +95,7 @@ def test_times_from_azimuth_match_the_true_times_and_the_slow_form(hdl32_scan):
     # bearing noise 0.05 deg is 14 us of rotation at 10 Hz
     assert np.abs(t - s.time).max() < 5e-5
     ref = slow_times(s.points, s.ring, 10.0, -1.0, math.radians(info["start_deg"]), math.radians(10), math.radians(2))
-    np.testing.assert_allclose(t, ref, atol=1e-12)
+    np.testing.assert_allclose(t, ref, atol=1e-8)  # the kernel's atan2 is good to 2.5e-7 rad
     # mirrored (counter-clockwise) head: same times, direction +1
     m = s.points * np.array([1.0, -1.0, 1.0])
     t2, info2 = times_from_azimuth(m, s.ring, 32, 10.0)

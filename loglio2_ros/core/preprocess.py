@@ -14,7 +14,7 @@ from numba import njit
 
 from .measurements import Scan
 from .ring_fals import estimate_normals
-from .scan_layout import recover_rings, times_from_azimuth
+from .scan_layout import recover_rings, scan_angles, times_from_azimuth
 
 logger = logging.getLogger(__name__)
 
@@ -108,8 +108,10 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     ring_ = _field(scan.ring, "ring", np.int64)
     inten = _field(scan.intensity, "intensity", np.float32)
 
+    need_time = time_ is None and time_from_azimuth and not deskewed and n > 0
+    angles = scan_angles(pts) if (ring_ is None or need_time) else None  # shared by both recoveries
     if ring_ is None:
-        ring, how = recover_rings(pts, n_rings, ring_recovery)
+        ring, how = recover_rings(pts, n_rings, ring_recovery, angles=angles)
         counters["derived_rings"] = 1
         _warn_once("ring_" + how, "cloud has no ring field: rings recovered from the %s",
                    "point order (organised cloud)" if how == "order" else "elevation angles (histogram clusters)",
@@ -118,8 +120,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         ring = ring_.copy()
     if deskewed:
         time_ = None  # motion-compensated to the stamp: all points at offset 0
-    elif time_ is None and time_from_azimuth and n:
-        time_, info = times_from_azimuth(pts, ring, n_rings, scan_rate)
+    elif need_time:
+        time_, info = times_from_azimuth(pts, ring, n_rings, scan_rate, angles=angles)
         if time_ is None:
             _warn_once("azimuth_time", "cloud has no time field and its point order is not a sweep (%s): "
                                        "no per-point times", info["reason"])

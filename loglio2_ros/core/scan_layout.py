@@ -19,6 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .ring_fals import _atan2_fast
+
 _TWO_PI = 2.0 * math.pi
 _ORDER_INLIERS = 0.9  # fraction of a cloud's points that must sit in their row's elevation cluster
 _JITTER = math.radians(2.0)  # backward azimuth steps within one ring up to this are noise, not a new turn
@@ -26,96 +28,141 @@ _START_SLACK = math.radians(10.0)  # a ring's first point up to this behind the 
 _MAX_BACKWARD = 0.05  # fraction of larger backward steps above which the order is not a sweep
 
 
-def _elevations(points):
-    """(elevation (N,), valid (N,)): finite points away from the origin (organised clouds hold zeros)."""
-    p = np.asarray(points, dtype=np.float64)
-    ok = np.isfinite(p).all(axis=1)
-    h = np.hypot(p[:, 0], p[:, 1])
-    ok &= (h * h + p[:, 2] * p[:, 2]) > 1e-6
-    el = np.full(p.shape[0], np.nan)
-    el[ok] = np.arctan2(p[ok, 2], h[ok])
-    return el, ok
+@njit(cache=True, nogil=True)
+def _angles_kernel(points, az, el):
+    n = points.shape[0]
+    for i in range(n):
+        x = points[i, 0]
+        y = points[i, 1]
+        z = points[i, 2]
+        h2 = x * x + y * y
+        if not (np.isfinite(h2 + z * z) and h2 + z * z > 1e-6 and h2 > 0.0):
+            az[i] = np.nan
+            el[i] = np.nan
+            continue
+        az[i] = _atan2_fast(y, x)
+        el[i] = _atan2_fast(z, math.sqrt(h2))
 
 
-def _rank_rows(row, el, ok, n_rows, strict=True):
-    """Ring of every point: its row renumbered by the row's median elevation (0 = lowest), or None
-    when two rows share a median or (strict) the rows do not each form one elevation cluster."""
-    r = row[ok]
-    e = el[ok]
-    if r.size == 0:
+def scan_angles(points):
+    """(azimuth atan2(y, x), elevation atan2(z, hypot(x, y))) of every point, (N,) each, to ~2.5e-7 rad; NaN
+    for non-finite points and points at the origin or on the z axis (organised clouds hold zeros)."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    az = np.empty(pts.shape[0])
+    el = np.empty(pts.shape[0])
+    _angles_kernel(pts, az, el)
+    return az, el
+
+
+@njit(cache=True, nogil=True)
+def _row_means(row, el, n_rows):
+    """(count (R,), mean elevation (R,), trimmed mean (R,)) of the valid points of every row; the trimmed mean
+    keeps the points within half the mean row spacing of the plain mean (one step against outliers)."""
+    cnt = np.zeros(n_rows, dtype=np.int64)
+    acc = np.zeros(n_rows)
+    for i in range(row.shape[0]):
+        e = el[i]
+        if np.isfinite(e):
+            cnt[row[i]] += 1
+            acc[row[i]] += e
+    lo = np.inf
+    hi = -np.inf
+    nr = 0
+    for g in range(n_rows):
+        if cnt[g] > 0:
+            acc[g] /= cnt[g]
+            lo = min(lo, acc[g])
+            hi = max(hi, acc[g])
+            nr += 1
+    trim = 0.5 * (hi - lo) / max(1, nr - 1)
+    cn = np.zeros(n_rows, dtype=np.int64)
+    tm = np.zeros(n_rows)
+    for i in range(row.shape[0]):
+        e = el[i]
+        g = row[i]
+        if np.isfinite(e) and abs(e - acc[g]) < trim:
+            cn[g] += 1
+            tm[g] += e
+    for g in range(n_rows):
+        tm[g] = tm[g] / cn[g] if cn[g] > 0 else acc[g]
+    return cnt, acc, tm
+
+
+@njit(cache=True, nogil=True)
+def _inliers(row, el, mean, tol):
+    """Valid points within tol[row] of their row's mean elevation, and the number of valid points."""
+    k = 0
+    m = 0
+    for i in range(row.shape[0]):
+        e = el[i]
+        if np.isfinite(e):
+            m += 1
+            g = row[i]
+            if abs(e - mean[g]) < tol[g]:
+                k += 1
+    return k, m
+
+
+def _rank_rows(row, el, n_rows, strict=True):
+    """Ring of every point: its row renumbered by the row's elevation (0 = lowest), or None when two rows share
+    it or (strict) fewer than 90 % of the points lie within half the spacing to the nearer neighbouring row of
+    their row's elevation (the trimmed mean of `_row_means`). Invalid points (NaN elevation) get -1."""
+    cnt, _, mean = _row_means(row, el, n_rows)
+    idx = np.nonzero(cnt)[0]
+    if idx.size < 2:
         return None
-    order = np.lexsort((e, r))
-    rs, es = r[order], e[order]
-    starts = np.searchsorted(rs, np.arange(n_rows))
-    ends = np.searchsorted(rs, np.arange(n_rows), side="right")
-    cnt = ends - starts
-    has = cnt > 0
-    med = np.full(n_rows, np.nan)
-    idx = np.nonzero(has)[0]
-    med[idx] = es[starts[idx] + (cnt[idx] - 1) // 2]
-    m = med[idx]
+    m = mean[idx]
     srt = np.sort(m)
-    gaps = np.diff(srt)
-    if idx.size < 2 or not (gaps > 0).all():
+    if not (np.diff(srt) > 0).all():
         return None
-    # half the spacing to the nearer neighbouring row, per row
-    pos = np.searchsorted(srt, m)
-    lo = np.where(pos > 0, srt[np.maximum(pos - 1, 0)], -np.inf)
-    hi = np.where(pos < srt.size - 1, srt[np.minimum(pos + 1, srt.size - 1)], np.inf)
-    half = 0.5 * np.minimum(m - lo, hi - m)
-    tol = np.full(n_rows, np.nan)
-    tol[idx] = half
-    inl = np.abs(e - med[r]) < tol[r]
-    if strict and np.count_nonzero(inl) < _ORDER_INLIERS * r.size:
-        return None
-    rank = np.full(n_rows, -1, dtype=np.int64)
+    if strict:
+        pos = np.searchsorted(srt, m)
+        lo = np.where(pos > 0, srt[np.maximum(pos - 1, 0)], -np.inf)
+        hi = np.where(pos < srt.size - 1, srt[np.minimum(pos + 1, srt.size - 1)], np.inf)
+        tol = np.zeros(n_rows)
+        tol[idx] = 0.5 * np.minimum(m - lo, hi - m)
+        k, n_valid = _inliers(row, el, mean, tol)
+        if k < _ORDER_INLIERS * n_valid:
+            return None
+    rank = np.full(n_rows + 1, -1, dtype=np.int64)  # the last entry: invalid points
     rank[idx[np.argsort(m)]] = np.arange(idx.size)
-    out = np.full(row.shape[0], -1, dtype=np.int64)
-    out[ok] = rank[r]
-    return out
+    return rank[np.where(np.isfinite(el), row, n_rows)]
 
 
-def rings_from_order(points, n_rings):
+def rings_from_order(points, n_rings, angles=None):
     """Rings from the point order of an organised cloud of N = n_rings x W points, or None.
 
     Tries row-major (row = i // W) and column-major (row = i % n_rings); a layout is accepted when at
     least 90 % of the valid points lie within half the spacing to the neighbouring row of their row's
-    median elevation. Rows are renumbered by median elevation, 0 = lowest (the order of a Velodyne's
-    firing sequence or of Ouster's top-first rows does not matter). Invalid points get -1.
+    elevation. Rows are renumbered by elevation, 0 = lowest (the order of a Velodyne's firing sequence
+    or of Ouster's top-first rows does not matter). Invalid points get -1. angles: `scan_angles(points)`.
     """
     n_rings = int(n_rings)
     n = int(np.asarray(points).shape[0])
     if n_rings < 2 or n == 0 or n % n_rings:
         return None
-    el, ok = _elevations(points)
+    _, el = angles if angles is not None else scan_angles(points)
     i = np.arange(n, dtype=np.int64)
     for row in (i // (n // n_rings), i % n_rings):
-        out = _rank_rows(row, el, ok, n_rings)
+        out = _rank_rows(row, el, n_rings)
         if out is not None:
             return out
     return None
 
 
 @njit(cache=True, nogil=True)
-def _sweep_rows(points, row, phase):
+def _sweep_rows(az, row, phase):
     """Rows of a cloud ordered ring by ring (each ring one sweep): a new row starts where the azimuth phase,
     measured from the first valid point in the direction of the median step, falls back by more than half a
     turn. row[i] = -1 and phase[i] = NaN for invalid points. Returns the number of rows."""
-    n = points.shape[0]
-    az = np.empty(n)
+    n = az.shape[0]
     steps = np.empty(n)
     k = 0
     prev = np.nan
     for i in range(n):
-        x = points[i, 0]
-        y = points[i, 1]
-        z = points[i, 2]
-        r2 = x * x + y * y + z * z
-        if not (np.isfinite(r2) and r2 > 1e-6 and x * x + y * y > 0.0):
-            az[i] = np.nan
+        a = az[i]
+        if not np.isfinite(a):
             continue
-        a = math.atan2(y, x)
-        az[i] = a
         if np.isfinite(prev):
             d = a - prev
             d -= _TWO_PI * math.floor((d + math.pi) / _TWO_PI)
@@ -124,10 +171,12 @@ def _sweep_rows(points, row, phase):
         prev = a
     if k < 16:
         return 0
-    med = np.median(steps[:k])
-    if med == 0.0:
+    npos = 0
+    for j in range(k):
+        npos += 1 if steps[j] > 0.0 else (-1 if steps[j] < 0.0 else 0)
+    if npos == 0:
         return 0
-    sign = 1.0 if med > 0.0 else -1.0
+    sign = 1.0 if npos > 0 else -1.0  # the sign of the median step
     n_rows = 0
     a0 = np.nan
     last = 0.0
@@ -151,21 +200,21 @@ def _sweep_rows(points, row, phase):
     return n_rows
 
 
-def rings_from_sweeps(points, n_rings):
+def rings_from_sweeps(points, n_rings, angles=None):
     """Rings of a cloud ordered ring by ring without being organised (dropped returns left out, as KITTI-like
     clouds and drivers that publish laser by laser do), or None.
 
     Rows end where the azimuth falls back by half a turn (`_sweep_rows`); accepted when there are at most
     n_rings rows and 90 % of the valid points lie in rows sweeping at least half a turn; rows are numbered
-    by their median elevation. Unlike elevation clustering this holds when the elevation seen from the
+    by their elevation. Unlike elevation clustering this holds when the elevation seen from the
     frame origin changes with range (lasers offset from the origin), so the rows' elevations are not checked
-    to cluster.
+    to cluster. angles: `scan_angles(points)`.
     """
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    n = pts.shape[0]
+    az, el = angles if angles is not None else scan_angles(points)
+    n = az.shape[0]
     row = np.empty(n, dtype=np.int64)
     phase = np.empty(n)
-    n_rows = _sweep_rows(pts, row, phase)
+    n_rows = _sweep_rows(az, row, phase)
     if n_rows < 2 or n_rows > int(n_rings):
         return None
     ok = row >= 0
@@ -176,11 +225,10 @@ def rings_from_sweeps(points, n_rings):
     np.maximum.at(hi, r, p)
     if np.count_nonzero((hi - lo)[r] >= math.pi) < _ORDER_INLIERS * r.size:
         return None
-    el, _ = _elevations(pts)
-    return _rank_rows(row, el, ok, n_rows, strict=False)
+    return _rank_rows(row, el, n_rows, strict=False)
 
 
-def rings_from_elevation(points, n_rings, bins_per_spacing=16):
+def rings_from_elevation(points, n_rings, bins_per_spacing=16, angles=None):
     """Ring index (0 = lowest beam) by clustering the elevations of a spinning LiDAR's points.
 
     A histogram of the elevations with `bins_per_spacing` bins per mean beam spacing (span / (n_rings - 1)),
@@ -188,11 +236,13 @@ def rings_from_elevation(points, n_rings, bins_per_spacing=16):
     the mean spacing apart are the beams, and each cluster ends at the lowest bin between two peaks. Beams
     may be spaced unevenly (a third of the mean spacing apart still separates). Fewer visible beams give
     fewer rows, numbered from the bottom. Non-finite points and points at the origin get -1.
+    angles: `scan_angles(points)`.
     """
     n_rings = int(n_rings)
     if n_rings < 1:
         raise ValueError(f"n_rings must be >= 1, got {n_rings}")
-    el, ok = _elevations(points)
+    _, el = angles if angles is not None else scan_angles(points)
+    ok = np.isfinite(el)
     out = np.full(el.shape[0], -1, dtype=np.int64)
     if not ok.any():
         return out
@@ -208,7 +258,7 @@ def rings_from_elevation(points, n_rings, bins_per_spacing=16):
     s = h.copy()
     s[1:-1] = h[:-2] + h[1:-1] + h[2:]
     bounds = _valley_bounds(s, n_rings, max(1, bins_per_spacing // 4))
-    out[ok] = np.searchsorted(bounds, b, side="right")
+    out[ok] = np.searchsorted(bounds, np.arange(nb), side="right")[b]  # cluster of every bin
     return out
 
 
@@ -235,44 +285,40 @@ def _valley_bounds(s, n_peaks, min_sep):
     return np.asarray(bounds, dtype=np.int64)
 
 
-def recover_rings(points, n_rings, method="auto"):
+def recover_rings(points, n_rings, method="auto", angles=None):
     """(ring (N,) int64, how): rings of a cloud without a ring field.
 
     method: "auto" (the point order when it checks out: `rings_from_order`, then `rings_from_sweeps`; else
     elevation clustering), "order" (the same), "elevation". how is "order" or "elevation", whichever was used.
+    angles: `scan_angles(points)` (computed here when not given).
     """
     if method not in ("auto", "order", "elevation"):
         raise ValueError(f"unknown ring recovery method {method!r}; use auto, order or elevation")
+    if angles is None:
+        angles = scan_angles(points)
     if method != "elevation":
-        ring = rings_from_order(points, n_rings)
+        ring = rings_from_order(points, n_rings, angles)
         if ring is None:
-            ring = rings_from_sweeps(points, n_rings)
+            ring = rings_from_sweeps(points, n_rings, angles)
         if ring is not None:
             return ring, "order"
-    return rings_from_elevation(points, n_rings), "elevation"
+    return rings_from_elevation(points, n_rings, angles=angles), "elevation"
 
 
 @njit(cache=True, nogil=True)
-def _azimuth_steps(points, ring, n_rings):
-    """Azimuth of every valid point (NaN otherwise), the wrapped steps between consecutive points of
-    the same ring in cloud order ((K,) in (-pi, pi]) and the first point of each ring (-1: none)."""
-    n = points.shape[0]
-    az = np.empty(n)
+def _azimuth_steps(az, ring, n_rings):
+    """The wrapped azimuth steps between consecutive valid points of the same ring in cloud order
+    ((K,) in (-pi, pi]) and the first point of each ring (-1: none)."""
+    n = az.shape[0]
     last = np.full(n_rings, -1, dtype=np.int64)
     first = np.full(n_rings, -1, dtype=np.int64)
     steps = np.empty(n)
     k = 0
     for i in range(n):
-        x = points[i, 0]
-        y = points[i, 1]
-        z = points[i, 2]
         g = ring[i]
-        r2 = x * x + y * y + z * z
-        if not (np.isfinite(r2) and r2 > 1e-6 and x * x + y * y > 0.0) or g < 0 or g >= n_rings:
-            az[i] = np.nan
+        a = az[i]
+        if not np.isfinite(a) or g < 0 or g >= n_rings:
             continue
-        a = math.atan2(y, x)
-        az[i] = a
         j = last[g]
         if j >= 0:
             d = a - az[j]
@@ -285,7 +331,7 @@ def _azimuth_steps(points, ring, n_rings):
         else:
             first[g] = i
         last[g] = i
-    return az, steps[:k], first
+    return steps[:k], first
 
 
 @njit(cache=True, nogil=True)
@@ -299,10 +345,10 @@ def _unwrap_phase(az, ring, n_rings, sign, a0, slack, jitter, out):
     n_back = 0
     for i in range(n):
         a = az[i]
-        if not np.isfinite(a):
+        g = ring[i]
+        if not np.isfinite(a) or g < 0 or g >= n_rings:
             out[i] = 0.0
             continue
-        g = ring[i]
         if np.isfinite(prev[g]):
             d = sign * (a - prev[g])
             if d - _TWO_PI * math.floor((d + math.pi) / _TWO_PI) < -jitter:  # wrapped to [-pi, pi)
@@ -317,7 +363,7 @@ def _unwrap_phase(az, ring, n_rings, sign, a0, slack, jitter, out):
     return n_back
 
 
-def times_from_azimuth(points, ring, n_rings, scan_rate, jitter=_JITTER):
+def times_from_azimuth(points, ring, n_rings, scan_rate, jitter=_JITTER, angles=None):
     """(times (N,) s from the first point's firing, info) for a spinning LiDAR's cloud without a time field,
     or (None, info) when the cloud order is not a sweep.
 
@@ -325,25 +371,24 @@ def times_from_azimuth(points, ring, n_rings, scan_rate, jitter=_JITTER):
     median azimuth step between consecutive points of one ring; the start is the first valid point's azimuth.
     Phases below 0 (points a little behind the start) are clamped to 0. info: direction (+1 counter-clockwise
     seen from above, -1 clockwise), start_deg, sweep_deg (the largest phase), backward (steps against the
-    rotation larger than `jitter`), reason (why None).
+    rotation larger than `jitter`), reason (why None). angles: `scan_angles(points)`.
     """
-    pts = np.ascontiguousarray(points, dtype=np.float64)
+    az, _ = angles if angles is not None else scan_angles(points)
     rg = np.ascontiguousarray(ring, dtype=np.int64)
     n_rings = int(n_rings)
     scan_rate = float(scan_rate)
     if not scan_rate > 0.0:
         raise ValueError(f"scan_rate must be > 0, got {scan_rate}")
-    az, steps, first = _azimuth_steps(pts, rg, n_rings)
+    steps, first = _azimuth_steps(az, rg, n_rings)
     info = {"direction": 0, "start_deg": float("nan"), "sweep_deg": 0.0, "backward": 0, "reason": ""}
     small = steps[np.abs(steps) < math.radians(10.0)]
     if small.size < 16:
         info["reason"] = "too few consecutive points of one ring"
         return None, info
-    med = float(np.median(small))
-    if med == 0.0:
+    sign = float(np.sign(np.count_nonzero(small > 0.0) - np.count_nonzero(small < 0.0)))  # the median's sign
+    if sign == 0.0:
         info["reason"] = "the azimuth does not advance along the point order"
         return None, info
-    sign = 1.0 if med > 0.0 else -1.0
     # the start: the earliest first azimuth of the rings (the beams may be staggered in azimuth, and a ring's
     # first return may come late), ignoring rings that start more than 45 deg before the median one
     fa = az[first[first >= 0]]
@@ -351,7 +396,7 @@ def times_from_azimuth(points, ring, n_rings, scan_rate, jitter=_JITTER):
     rel = sign * (fa - a_first)
     rel -= _TWO_PI * np.floor((rel + math.pi) / _TWO_PI)
     a0 = a_first + sign * float(rel[rel >= np.median(rel) - math.pi / 4].min())
-    out = np.empty(pts.shape[0])
+    out = np.empty(az.shape[0])
     n_back = _unwrap_phase(az, rg, n_rings, sign, a0, _START_SLACK, float(jitter), out)
     sweep = float(out.max())
     info.update(direction=int(sign), start_deg=math.degrees(a0), sweep_deg=math.degrees(sweep),
