@@ -592,18 +592,19 @@ def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, capl
 
 
 def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog):
-    """Clouds without per-point time (no undistortion) and without ring (rings derived from elevation): one
-    warning each for the whole run, every scan processed, the estimate still follows the ground truth."""
+    """Clouds without per-point time (recovered from the azimuth: undistortion stays on) and without ring
+    (rings recovered): one warning for the rings for the whole run, none for the times, every scan processed,
+    the estimate still follows the ground truth."""
     bare = [("scan", _copy_scan(e[1], ring=None, time=None)) if e[0] == "scan" else e for e in events]
     with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
         pipe, results = run_events(rec, bare)
-    assert len(warnings_matching(caplog, "no per-point time")) == 1
+    assert not warnings_matching(caplog, "no per-point time")
     assert len(warnings_matching(caplog, "no ring field")) == 1
     assert_finite(results)
     assert len(results) >= len(rec.scans) - pipe.counters["scans_skipped_init"] - 1
     ate = ate_of(results, rec.gt)["ate_rmse_m"]
     print("no time / no ring: ATE", ate)
-    assert ate < 0.3
+    assert ate < 0.006
 
 
 def test_missing_fields_in_pointcloud2_detected():

@@ -204,6 +204,9 @@ def test_real_ouster_scan_reader(real_scan):
     assert 0.0 <= s.time.min() and 0.099 < s.time.max() < 0.1
     out = preprocess(s, 1.0, 1, 128, 1024)
     assert out.counters["blind_points"] >= zero.sum() and out.has_time
+    out0 = preprocess(s, 0.0, 1, 128, 1024)  # no blind distance: the zeros are still no points
+    assert out0.counters["blind_points"] == zero.sum() and len(out0) == len(s) - zero.sum()
+    assert np.all(np.any(out0.points != 0.0, axis=1))
 
 
 def test_real_ouster_rings_times_and_normals(real_scan):
@@ -224,3 +227,44 @@ def test_real_ouster_rings_times_and_normals(real_scan):
     assert a.counters["normal_points"] > 0.8 * len(a)  # 128-beam Ring FALS on real data
     assert b.counters["derived_rings"] == 1 and b.counters["derived_times"] == 1
     assert b.counters["normal_points"] >= 0.95 * a.counters["normal_points"]
+
+
+def test_pipeline_without_a_time_field_keeps_its_accuracy():
+    """A spinning LiDAR's recording without the time field, default configuration plus the sensor keys: the
+    azimuth times keep the undistortion, so the ATE is that of the recording with the field; the same clouds
+    shuffled (no sweep order: no times, no undistortion) show what is at stake."""
+    import dataclasses
+
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.core.odometry import Pipeline
+    from loglio2_ros.replay import ate_of
+
+    rec = generate("street", 3, 4.0, lidar="hdl32", n_cols=600)
+    keys = ("common.lid_topic", "common.imu_topic", "preprocess.lidar_type", "preprocess.scan_line",
+            "preprocess.scan_rate", "preprocess.Horizon_SCAN", "preprocess.blind", "mapping.extrinsic_T",
+            "mapping.extrinsic_R")
+    cfg = Config.from_flat({k: rec.params[k] for k in keys})
+
+    def ate(scans):
+        pipe = Pipeline(cfg)
+        ev = [(float(t), 0, j) for j, t in enumerate(rec.imu.t)] + [(s.stamp + 0.1, 1, s) for s in scans]
+        out = []
+        for t, kind, x in sorted(ev, key=lambda e: (e[0], e[1])):
+            if kind == 0:
+                pipe.add_imu(t, rec.imu.gyro[x], rec.imu.acc[x])
+            else:
+                out += pipe.add_scan(x)
+        return ate_of(out + pipe.flush(), rec.gt)["ate_rmse_m"]
+
+    rng = np.random.default_rng(0)
+
+    def shuffled(s):
+        p = rng.permutation(len(s))
+        return dataclasses.replace(s, points=s.points[p], ring=s.ring[p], intensity=s.intensity[p], time=None)
+
+    with_time = ate(rec.scans)
+    recovered = ate([dataclasses.replace(s, time=None) for s in rec.scans])
+    none = ate([shuffled(s) for s in rec.scans])
+    print(f"ATE with the time field {with_time:.4f} m, azimuth times {recovered:.4f} m, none {none:.4f} m")
+    assert recovered <= 1.1 * with_time
+    assert none > 1.8 * with_time

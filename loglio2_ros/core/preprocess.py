@@ -71,7 +71,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     per-point times from the cloud or, if absent and `time_from_azimuth`, from the azimuth at `scan_rate`
     (`scan_layout.times_from_azimuth`; none when `deskewed`) -> drop non-finite points (and non-finite
     times) -> Ring FALS on all finite points (when `compute_normals`) -> shift the offsets if the header
-    stamp was at the scan end -> drop points closer than `blind` or farther than `max_range` -> keep every
+    stamp was at the scan end -> drop points closer than `blind` (and points exactly at the origin, the
+    invalid returns of organised clouds, counted with them) or farther than `max_range` -> keep every
     `point_filter_num`-th point of each ring -> sort by time.
     Points without a normal are kept (and counted); the reference drops them.
     """
@@ -123,8 +124,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     elif need_time:
         time_, info = times_from_azimuth(pts, ring, n_rings, scan_rate, angles=angles)
         if time_ is None:
-            _warn_once("azimuth_time", "cloud has no time field and its point order is not a sweep (%s): "
-                                       "no per-point times", info["reason"])
+            _warn_once("azimuth_time", "cloud has no time field and no times from the azimuth (%s): no per-point "
+                                       "times", info["reason"])
         else:
             counters["derived_times"] = 1
             _warn_once("azimuth_time_ok", "cloud has no time field: per-point times from the azimuth at %.1f Hz "
@@ -235,7 +236,7 @@ def _filter_chain(points, times, has_time, ring, n_rings, blind2, max2, k, sel):
             tmin = min(tmin, times[i])
             tmax = max(tmax, times[i])
         r2 = x * x + y * y + z * z
-        if r2 < blind2:
+        if r2 < blind2 or r2 == 0.0:  # exact zeros: invalid returns of organised clouds, whatever the blind
             n_blind += 1
             continue
         if r2 > max2:
