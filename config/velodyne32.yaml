@@ -18,7 +18,7 @@
       timestamp_unit: -1  # -1 detect the per-point time unit; 0 s, 1 ms, 2 us, 3 ns force it
       deskewed: false  # true: clouds already motion-compensated to their stamp (times ignored)
       time_from_azimuth: true  # clouds without a time field: per-point times from the azimuth
-      ring_recovery: auto  # clouds without a ring field: auto | order | elevation
+      ring_recovery: auto  # clouds without a ring field: auto (point order, else elevations) | elevation
     mapping:
       down_sample_size: 0.4
       max_iteration: 3

@@ -3,6 +3,7 @@
 Reference messages are packed point by point with `struct` (an independent slow form), not
 with the module's own dtype builder.
 """
+import math
 import struct
 from types import SimpleNamespace as NS
 
@@ -366,3 +367,34 @@ def test_rosbags_path_needs_no_rclpy(monkeypatch):
     np.testing.assert_allclose(s.time, t, atol=1e-9)
     with pytest.raises(ImportError):
         import sensor_msgs.msg  # noqa: F401  (the block is effective)
+
+
+def test_real_ouster_os1_128_bytes():
+    """One real Ouster OS-1-128 cloud (test/data, CDR bytes as recorded: 128 x 1024 organised, point_step 48,
+    x y z float32, t uint32 ns, ring uint16, range uint32 mm; invalid returns are zeros but for ring) against
+    values unpacked with struct, point by point, at every 97th point."""
+    import lzma
+    from pathlib import Path
+
+    raw = lzma.decompress((Path(__file__).parent / "data" / "ouster_os1_128_scan.cdr.xz").read_bytes())
+    msg = ts().deserialize_cdr(raw, "sensor_msgs/msg/PointCloud2")
+    assert (msg.height, msg.width, msg.point_step, msg.row_step) == (128, 1024, 48, 48 * 1024)
+    scan = pc.pointcloud2_to_scan(msg)
+    assert scan.points.shape == (131072, 3) and scan.time_unit == "ns" and scan.meta["lidar_type"] == "ouster"
+    data = bytes(msg.data)
+    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    for i in range(0, 131072, 97):
+        x, y, z = struct.unpack_from("<3f", data, 48 * i)
+        t_ns, = struct.unpack_from("<I", data, 48 * i + 20)
+        ring, = struct.unpack_from("<H", data, 48 * i + 26)
+        rng_mm, = struct.unpack_from("<I", data, 48 * i + 32)
+        np.testing.assert_array_equal(scan.points[i], np.array([x, y, z], np.float32))
+        assert scan.ring[i] == ring == i // 1024  # rows are the beams
+        if rng_mm == 0:  # an invalid return: zeros
+            assert (x, y, z, t_ns) == (0.0, 0.0, 0.0, 0)
+        else:
+            assert abs(math.sqrt(x * x + y * y + z * z) - rng_mm * 1e-3) < 0.05  # range to the lens, not the origin
+            assert scan.stamp + scan.time[i] == pytest.approx(stamp + t_ns * 1e-9, abs=1e-6)
+    zero = ~np.any(scan.points != 0.0, axis=1)
+    assert 0.15 < zero.mean() < 0.22  # this scan: 18 % invalid returns
+    assert 0.099 < scan.time.max() - scan.time[~zero].min() < 0.1  # one 10 Hz sweep

@@ -189,29 +189,13 @@ def test_rings_from_order_of_an_organised_cloud(hdl64_scans):
     assert rings_from_order(pts.reshape(-1, 3)[:-1], 64) is None  # not rows x columns
 
 
-def test_real_ouster_scan_reader(real_scan):
-    """Real bytes: 128 x 1024 organised, ns times, invalid returns as zeros (kept by the reader, dropped by
-    the blind filter)."""
-    msg, s = real_scan
-    assert (msg.height, msg.width, msg.point_step) == (128, 1024, 48)
-    assert s.points.shape == (131072, 3) and s.time_unit == "ns"
-    assert s.ring.min() == 0 and s.ring.max() == 127
-    zero = ~np.any(s.points != 0.0, axis=1)
-    assert 0.15 < zero.mean() < 0.25  # this scan: 18 % invalid
-    rng_mm = np.frombuffer(bytes(msg.data), np.uint8).reshape(-1, 48)[:, 32:36].copy().view("<u4").ravel()
-    np.testing.assert_array_equal(zero, rng_mm == 0)
-    np.testing.assert_allclose(np.linalg.norm(s.points[~zero], axis=1), rng_mm[~zero] * 1e-3, atol=0.05)
-    assert 0.0 <= s.time.min() and 0.099 < s.time.max() < 0.1
-    out = preprocess(s, 1.0, 1, 128, 1024)
-    assert out.counters["blind_points"] >= zero.sum() and out.has_time
-    out0 = preprocess(s, 0.0, 1, 128, 1024)  # no blind distance: the zeros are still no points
-    assert out0.counters["blind_points"] == zero.sum() and len(out0) == len(s) - zero.sum()
-    assert np.all(np.any(out0.points != 0.0, axis=1))
-
-
 def test_real_ouster_rings_times_and_normals(real_scan):
+    """The real 128-beam scan (invalid returns as zeros, the reader's test is in test_pointcloud.py)."""
     _, s = real_scan
     valid = np.any(s.points != 0.0, axis=1)
+    out0 = preprocess(s, 0.0, 1, 128, 1024)  # no blind distance: the zeros are still no points
+    assert out0.counters["blind_points"] == np.count_nonzero(~valid) and len(out0) == np.count_nonzero(valid)
+    assert np.all(np.any(out0.points != 0.0, axis=1))
     truth = 127 - s.ring.astype(np.int64)  # Ouster's ring 0 is the top beam
     ring, how = recover_rings(s.points, 128)
     assert how == "order"

@@ -30,7 +30,18 @@ REAL_SCAN = Path(__file__).resolve().parents[2] / "test" / "data" / "ouster_os1_
 
 
 def _median_ms(fn, repeats):
+    """Median ms of CPU time of this thread (numba kernels and numpy run in it), after a warm-up call: on a
+    shared machine wall time mostly measures the other processes."""
     fn()  # warm-up (compilation, caches)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        fn()
+        ts.append((time.thread_time() - t0) * 1e3)
+    return float(np.median(ts))
+
+
+def _wall_ms(fn, repeats):
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -92,7 +103,9 @@ def bench_cloud(name, msg, scan, cfg, repeats):
     row["fals_median"] = _median_ms(lambda: rf._median_gather(nrmp, 2, kept_pix, med), repeats)
     row["preprocess"] = _median_ms(lambda: preprocess(scan, **kw), repeats)
     row["preprocess_no_fields"] = _median_ms(lambda: preprocess(bare, **kw), repeats)
+    row["preprocess_wall"] = _wall_ms(lambda: preprocess(scan, **kw), repeats)
     row["us_per_raw_point"] = 1e3 * row["preprocess"] / max(1, len(scan))
+    row["us_per_raw_point_no_fields"] = 1e3 * row["preprocess_no_fields"] / max(1, len(scan))
     return row
 
 
@@ -114,13 +127,16 @@ def main(argv=None):
                                 "preprocess.blind": 1.0 if "os1" in name else 2.0})
         rows.append(bench_cloud(name, msg, scan, cfg, args.repeats))
     keys = ["parse", "rings", "times", "filter", "fals_image", "fals_normals", "fals_median", "preprocess",
-            "preprocess_no_fields"]
-    print(f"{'cloud':24s} {'raw':>7s} {'kept':>6s} " + " ".join(f"{k:>10s}" for k in keys) + "  us/raw pt")
+            "preprocess_no_fields", "preprocess_wall"]
+    short = ["parse", "rings", "times", "filter", "image", "fals", "median", "total", "no fields", "wall"]
+    print(f"{'cloud':22s} {'raw':>7s} {'kept':>6s} " + " ".join(f"{k:>9s}" for k in short) + "  us/raw pt")
     for r in rows:
-        print(f"{r['cloud']:24s} {r['raw_points']:7d} {r['kept_points']:6d} "
-              + " ".join(f"{r.get(k, float('nan')):10.2f}" for k in keys) + f"  {r['us_per_raw_point']:.3f}")
-    print("(ms per scan, median of", args.repeats, "runs; preprocess = filters + Ring FALS with the fields, "
-          "preprocess_no_fields = the same cloud without ring and time fields, recovered)")
+        print(f"{r['cloud']:22s} {r['raw_points']:7d} {r['kept_points']:6d} "
+              + " ".join(f"{r.get(k, float('nan')):9.2f}" for k in keys)
+              + f"  {r['us_per_raw_point']:.3f} / {r['us_per_raw_point_no_fields']:.3f}")
+    print(f"(ms of CPU per scan, median of {args.repeats} runs; total = preprocess with the ring and time fields, "
+          "no fields = the same cloud without them (recovered), wall = total in wall time; us per raw point with / "
+          "without the fields)")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

@@ -22,7 +22,7 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 # integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
-RING_RECOVERY = ("auto", "order", "elevation")
+RING_RECOVERY = ("auto", "elevation")
 # preprocess.timestamp_unit: the reference's codes (preprocess.h SEC, MS, US, NS) and -1 = detect from the spread
 TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
 
@@ -147,8 +147,8 @@ class Preprocess:
         "a spinning LiDAR's cloud without a time field gets per-point times from the azimuth and scan_rate "
         "(rotation direction and start angle read from the point order; a cloud whose order is no sweep keeps none)"))
     ring_recovery: str = field(default="auto", metadata=_meta(
-        "rings of a cloud without a ring field: auto (the point order of an organised cloud when its rows are "
-        "beams, else elevation clustering), order (same), elevation (histogram clustering of the elevations)",
+        "rings of a cloud without a ring field: auto (from the point order when the cloud is organised in rows of "
+        "beams or ordered laser by laser, else by clustering the elevations), elevation (always by clustering)",
         _choice(RING_RECOVERY)))
 
 

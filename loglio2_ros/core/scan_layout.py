@@ -289,11 +289,11 @@ def recover_rings(points, n_rings, method="auto", angles=None):
     """(ring (N,) int64, how): rings of a cloud without a ring field.
 
     method: "auto" (the point order when it checks out: `rings_from_order`, then `rings_from_sweeps`; else
-    elevation clustering), "order" (the same), "elevation". how is "order" or "elevation", whichever was used.
+    elevation clustering) or "elevation". how is "order" or "elevation", whichever was used.
     angles: `scan_angles(points)` (computed here when not given).
     """
-    if method not in ("auto", "order", "elevation"):
-        raise ValueError(f"unknown ring recovery method {method!r}; use auto, order or elevation")
+    if method not in ("auto", "elevation"):
+        raise ValueError(f"unknown ring recovery method {method!r}; use auto or elevation")
     if angles is None:
         angles = scan_angles(points)
     if method != "elevation":
