@@ -130,36 +130,52 @@ def test_preprocess_recovers_times_or_trusts_a_deskewed_cloud(hdl32_scan):
         assert d.counters["no_time_scans"] == 0 and d.counters["derived_times"] == 0
 
 
+def _elevation_jitter(pts, sigma_deg, seed=0):
+    """The points with their elevation perturbed by N(0, sigma) (range and azimuth kept)."""
+    r = np.linalg.norm(pts, axis=1)
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    el = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+    el = el + np.random.default_rng(seed).normal(0.0, np.radians(sigma_deg), len(pts))
+    return np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)]
+
+
+def _normals_kept(pts, ring, time, n_rings, n_cols, **kw):
+    """(points with a normal given the true rings, fraction of them that get one with recovered rings)."""
+    a = preprocess(Scan(0.0, pts, ring=ring, time=time), 2.0, 4, n_rings, n_cols)
+    b = preprocess(Scan(0.0, pts, time=time), 2.0, 4, n_rings, n_cols, **kw)
+    assert b.counters["derived_rings"] == 1
+    assert b.counters["normal_points"] == np.count_nonzero(np.isfinite(b.normals[:, 0]))
+    return a.counters["normal_points"] / len(a), b.counters["normal_points"] / a.counters["normal_points"]
+
+
 def test_rings_of_an_uneven_64_beam_head(hdl64_scans):
-    """Elevation clustering finds every laser of an HDL-64E-like table, and Ring FALS then gives a normal to
-    (almost) every point that gets one with the true ring field."""
+    """Elevation clustering separates every laser of an HDL-64E-like table (1/3 and 1/2 deg spacings) under
+    0.08 deg of elevation noise, and Ring FALS then gives a normal to every point that gets one with the true
+    ring field (the target: 95 %)."""
     for s in hdl64_scans:
-        ring, how = recover_rings(s.points, 64)
-        assert how == "elevation"  # dropouts: not an organised cloud
-        assert np.mean(ring == s.ring) > 0.999
-        a = preprocess(Scan(0.0, s.points, ring=s.ring, time=s.time), 2.0, 4, 64, 2000)
-        b = preprocess(Scan(0.0, s.points, time=s.time), 2.0, 4, 64, 2000)
-        assert b.counters["derived_rings"] == 1 and len(a) == len(b)
-        with_true = np.isfinite(a.normals[:, 0])
-        assert with_true.mean() > 0.8
-        kept = np.isfinite(b.normals[:, 0])[with_true].mean()
-        assert kept >= 0.99
-        assert b.counters["normal_points"] == np.count_nonzero(np.isfinite(b.normals[:, 0]))
+        pts = _elevation_jitter(s.points, 0.08)
+        ring, how = recover_rings(pts, 64)
+        assert how == "elevation"  # dropped returns: not an organised cloud, and column by column
+        assert np.mean(ring == s.ring) > 0.96
+        with_true, kept = _normals_kept(pts, s.ring, s.time, 64, 2000)
+        print(f"uneven 64: rings right {np.mean(ring == s.ring):.4f}, normals {with_true:.4f} kept {kept:.4f}")
+        assert with_true > 0.99 and kept >= 0.99
 
 
 def test_rings_of_a_cloud_ordered_by_laser_with_an_offset_origin(hdl64_by_laser):
     """Laser by laser, the frame origin 0.2 m below the optical centre (elevations change with range, so
-    elevation clustering cannot separate 1/3 deg beams): the rows come from the sweeps of the point order."""
+    clustering cannot separate 1/3 deg beams) and 0.05 deg of elevation noise: the rows come from the sweeps
+    of the point order, and so do the times."""
     for s in hdl64_by_laser:
-        pts = s.points + np.array([0.0, 0.0, 0.2])
+        pts = _elevation_jitter(s.points + np.array([0.0, 0.0, 0.2]), 0.05)
         ring, how = recover_rings(pts, 64)
         assert how == "order" and np.mean(ring == s.ring) > 0.9998
-        assert np.mean(rings_from_elevation(pts, 64) == s.ring) < 0.5
-        a = preprocess(Scan(0.0, pts, ring=s.ring, time=s.time), 2.0, 4, 64, 2000)
+        with_true, kept = _normals_kept(pts, s.ring, s.time, 64, 2000)
+        _, kept_el = _normals_kept(pts, s.ring, s.time, 64, 2000, ring_recovery="elevation")
+        print(f"by laser, offset: normals {with_true:.4f}, kept {kept:.4f}, by elevations {kept_el:.4f}")
+        assert with_true > 0.99 and kept >= 0.99 and kept_el < 0.9
         b = preprocess(Scan(0.0, pts), 2.0, 4, 64, 2000)
-        with_true = np.isfinite(a.normals[:, 0])
-        assert with_true.mean() > 0.8
-        assert np.isfinite(b.normals[:, 0])[np.argsort(b.times, kind="stable")].sum() >= 0.99 * with_true.sum()
+        a = preprocess(Scan(0.0, pts, ring=s.ring, time=s.time), 2.0, 4, 64, 2000)
         assert b.counters["derived_times"] == 1 and np.abs(np.sort(b.times) - np.sort(a.times)).max() < 1e-3
         perm = np.random.default_rng(1).permutation(len(pts))
         assert rings_from_sweeps(pts[perm], 64) is None
