@@ -15,8 +15,8 @@ import pytest
 
 from loglio2_ros.core.measurements import Scan
 from loglio2_ros.core.preprocess import preprocess
-from loglio2_ros.core.scan_layout import (recover_rings, rings_from_elevation, rings_from_order, rings_from_sweeps,
-                                            times_from_azimuth)
+from loglio2_ros.core.scan_layout import (beam_origin_height, recover_rings, rings_from_elevation, rings_from_order,
+                                            rings_from_sweeps, scan_angles, times_from_azimuth)
 from loglio2_ros.sim import generate, lidar as sim_lidar
 
 REAL_SCAN = Path(__file__).parent / "data" / "ouster_os1_128_scan.cdr.xz"
@@ -148,24 +148,28 @@ def _normals_kept(pts, ring, time, n_rings, n_cols, **kw):
     return a.counters["normal_points"] / len(a), b.counters["normal_points"] / a.counters["normal_points"]
 
 
-def test_rings_of_an_uneven_64_beam_head(hdl64_scans):
+@pytest.mark.parametrize("dz, sigma, right", [(0.0, 0.08, 0.96), (0.2, 0.05, 0.998), (-0.15, 0.0, 0.999)])
+def test_rings_of_an_uneven_64_beam_head(hdl64_scans, dz, sigma, right):
     """Elevation clustering separates every laser of an HDL-64E-like table (1/3 and 1/2 deg spacings) under
-    0.08 deg of elevation noise, and Ring FALS then gives a normal to every point that gets one with the true
-    ring field (the target: 95 %)."""
+    elevation noise, also with the frame origin dz below the beams' origin (elevations that change with
+    range: `beam_origin_height` finds dz), and Ring FALS then gives a normal to every point that gets one with
+    the true ring field (the target: 95 %)."""
     for s in hdl64_scans:
-        pts = _elevation_jitter(s.points, 0.08)
+        pts = _elevation_jitter(s.points + np.array([0.0, 0.0, dz]), sigma)
         ring, how = recover_rings(pts, 64)
         assert how == "elevation"  # dropped returns: not an organised cloud, and column by column
-        assert np.mean(ring == s.ring) > 0.96
+        valid = np.isfinite(scan_angles(pts)[1])
+        assert beam_origin_height(pts, valid, np.radians(26.9 / 63)) == pytest.approx(dz, abs=0.011)
         with_true, kept = _normals_kept(pts, s.ring, s.time, 64, 2000)
-        print(f"uneven 64: rings right {np.mean(ring == s.ring):.4f}, normals {with_true:.4f} kept {kept:.4f}")
+        print(f"uneven 64, dz {dz}: rings right {np.mean(ring == s.ring):.4f}, normals {with_true:.4f} kept {kept:.4f}")
+        assert np.mean(ring == s.ring) > right
         assert with_true > 0.99 and kept >= 0.99
 
 
 def test_rings_of_a_cloud_ordered_by_laser_with_an_offset_origin(hdl64_by_laser):
-    """Laser by laser, the frame origin 0.2 m below the optical centre (elevations change with range, so
-    clustering cannot separate 1/3 deg beams) and 0.05 deg of elevation noise: the rows come from the sweeps
-    of the point order, and so do the times."""
+    """Laser by laser, the frame origin 0.2 m below the beams' origin (elevations change with range) and 0.05 deg
+    of elevation noise: the rows come from the sweeps of the point order, and so do the times; elevation
+    clustering, forced, gets there too."""
     for s in hdl64_by_laser:
         pts = _elevation_jitter(s.points + np.array([0.0, 0.0, 0.2]), 0.05)
         ring, how = recover_rings(pts, 64)
@@ -173,7 +177,7 @@ def test_rings_of_a_cloud_ordered_by_laser_with_an_offset_origin(hdl64_by_laser)
         with_true, kept = _normals_kept(pts, s.ring, s.time, 64, 2000)
         _, kept_el = _normals_kept(pts, s.ring, s.time, 64, 2000, ring_recovery="elevation")
         print(f"by laser, offset: normals {with_true:.4f}, kept {kept:.4f}, by elevations {kept_el:.4f}")
-        assert with_true > 0.99 and kept >= 0.99 and kept_el < 0.9
+        assert with_true > 0.99 and kept >= 0.99 and kept_el >= 0.99
         b = preprocess(Scan(0.0, pts), 2.0, 4, 64, 2000)
         a = preprocess(Scan(0.0, pts, ring=s.ring, time=s.time), 2.0, 4, 64, 2000)
         assert b.counters["derived_times"] == 1 and np.abs(np.sort(b.times) - np.sort(a.times)).max() < 1e-3

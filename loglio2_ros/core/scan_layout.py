@@ -228,15 +228,65 @@ def rings_from_sweeps(points, n_rings, angles=None):
     return _rank_rows(row, el, n_rows, strict=False)
 
 
+@njit(cache=True, nogil=True)
+def _elevations_at(points, idx, h, out):
+    """out[k] = atan2(z - h, hypot(x, y)) of points[idx[k]]: elevations seen from (0, 0, h)."""
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        x = points[i, 0]
+        y = points[i, 1]
+        out[k] = _atan2_fast(points[i, 2] - h, math.sqrt(x * x + y * y))
+
+
+@njit(cache=True, nogil=True)
+def _sharpness(points, idx, h, width):
+    """Sum of the squared counts of a histogram (bins of `width` rad) of the elevations seen from (0, 0, h): the
+    larger, the tighter the beams' clusters."""
+    nb = int(math.pi / width) + 2
+    cnt = np.zeros(nb, dtype=np.int64)
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        x = points[i, 0]
+        y = points[i, 1]
+        e = _atan2_fast(points[i, 2] - h, math.sqrt(x * x + y * y))
+        cnt[min(nb - 1, max(0, int((e + 0.5 * math.pi) / width)))] += 1
+    s = 0
+    for b in range(nb):
+        s += cnt[b] * cnt[b]
+    return s
+
+
+def beam_origin_height(points, valid, spacing, max_offset=0.5, n_sample=4000):
+    """Height h of the beams' common origin above the frame origin, from the data: the h in
+    [-max_offset, max_offset] m whose elevations atan2(z - h, hypot(x, y)) cluster tightest (a coarse grid of
+    5 cm, then 5 mm around the best), on at most n_sample points. 0 unless it sharpens the histogram by 5 %.
+    A frame origin away from the optical centres makes a beam's elevation change with range (by h / range),
+    which blurs 1/3 deg beams into each other at short range."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    idx = np.flatnonzero(valid)
+    idx = idx[:: max(1, idx.size // n_sample)]
+    width = 0.25 * float(spacing)
+    if idx.size < 100 or not width > 0.0:
+        return 0.0
+    base = _sharpness(pts, idx, 0.0, width)
+    grid = np.arange(-max_offset, max_offset + 1e-9, 0.05)
+    score = [_sharpness(pts, idx, float(h), width) for h in grid]
+    h0 = float(grid[int(np.argmax(score))])
+    fine = h0 + np.arange(-0.025, 0.02501, 0.005)
+    score = [_sharpness(pts, idx, float(h), width) for h in fine]
+    k = int(np.argmax(score))
+    return float(fine[k]) if score[k] > 1.05 * base else 0.0
+
+
 def rings_from_elevation(points, n_rings, bins_per_spacing=16, angles=None):
     """Ring index (0 = lowest beam) by clustering the elevations of a spinning LiDAR's points.
 
-    A histogram of the elevations with `bins_per_spacing` bins per mean beam spacing (span / (n_rings - 1)),
-    smoothed by a 3-bin box, has one peak per beam; the n_rings highest local maxima at least a quarter of
-    the mean spacing apart are the beams, and each cluster ends at the lowest bin between two peaks. Beams
-    may be spaced unevenly (a third of the mean spacing apart still separates). Fewer visible beams give
-    fewer rows, numbered from the bottom. Non-finite points and points at the origin get -1.
-    angles: `scan_angles(points)`.
+    The elevations are taken from the beams' common origin (`beam_origin_height`). A histogram of them with
+    `bins_per_spacing` bins per mean beam spacing (the 0.1-99.9 % span / (n_rings - 1)), smoothed by a 3-bin
+    box, has one peak per beam; the n_rings highest local maxima at least a quarter of the mean spacing apart
+    are the beams, and each cluster ends at the lowest bin between two peaks. Beams may be spaced unevenly (a
+    third of the mean spacing apart still separates). Fewer visible beams give fewer rows, numbered from the
+    bottom. Non-finite points and points at the origin get -1. angles: `scan_angles(points)`.
     """
     n_rings = int(n_rings)
     if n_rings < 1:
@@ -247,16 +297,20 @@ def rings_from_elevation(points, n_rings, bins_per_spacing=16, angles=None):
     if not ok.any():
         return out
     e = el[ok]
-    lo, hi = float(e.min()), float(e.max())
-    if n_rings == 1 or not (hi > lo):
+    if n_rings == 1 or not (e.max() > e.min()):
         out[ok] = 0
         return out
+    lo, hi = np.quantile(e[:: max(1, e.size // 20000)], (0.001, 0.999))
+    h = beam_origin_height(points, ok, (hi - lo) / (n_rings - 1))
+    if h != 0.0:
+        _elevations_at(np.ascontiguousarray(points, dtype=np.float64), np.flatnonzero(ok), h, e)
+    lo, hi = float(e.min()), float(e.max())
     width = (hi - lo) / (n_rings - 1) / float(bins_per_spacing)
     nb = int((hi - lo) / width) + 3
     b = np.minimum(((e - lo) / width).astype(np.int64) + 1, nb - 2)
-    h = np.bincount(b, minlength=nb).astype(np.float64)
-    s = h.copy()
-    s[1:-1] = h[:-2] + h[1:-1] + h[2:]
+    hist = np.bincount(b, minlength=nb).astype(np.float64)
+    s = hist.copy()
+    s[1:-1] = hist[:-2] + hist[1:-1] + hist[2:]
     bounds = _valley_bounds(s, n_rings, max(1, bins_per_spacing // 4))
     out[ok] = np.searchsorted(bounds, np.arange(nb), side="right")[b]  # cluster of every bin
     return out
