@@ -124,6 +124,8 @@ def test_preprocess_recovers_times_or_trusts_a_deskewed_cloud(hdl32_scan):
     assert rec.has_time and rec.counters["derived_times"] == 1 and rec.counters["no_time_scans"] == 0
     assert len(rec) == len(ref) and rec.scan_duration == pytest.approx(ref.scan_duration, abs=1e-4)
     assert np.abs(rec.times - ref.times).max() < 5e-5
+    zeros = preprocess(Scan(0.0, s.points, ring=s.ring, time=np.zeros(len(s))), 1.0, 4, 32, 900)
+    assert zeros.counters["derived_times"] == 1 and np.abs(zeros.times - rec.times).max() == 0.0
     for sc in (Scan(0.0, s.points, ring=s.ring, time=s.time), Scan(0.0, s.points, ring=s.ring)):
         d = preprocess(sc, 1.0, 4, 32, 900, deskewed=True)
         assert not d.has_time and d.scan_duration == 0.0 and np.all(d.times == 0.0)

@@ -68,12 +68,12 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
 
     Order: rings from the cloud or, if absent, recovered (`scan_layout.recover_rings(ring_recovery)`) ->
-    per-point times from the cloud or, if absent and `time_from_azimuth`, from the azimuth at `scan_rate`
-    (`scan_layout.times_from_azimuth`; none when `deskewed`) -> drop non-finite points (and non-finite
-    times) -> Ring FALS on all finite points (when `compute_normals`) -> shift the offsets if the header
-    stamp was at the scan end -> drop points closer than `blind` (and points exactly at the origin, the
-    invalid returns of organised clouds, counted with them) or farther than `max_range` -> keep every
-    `point_filter_num`-th point of each ring -> sort by time.
+    per-point times from the cloud or, if absent (or one value for all) and `time_from_azimuth`, from the
+    azimuth at `scan_rate` (`scan_layout.times_from_azimuth`; none when `deskewed`) -> drop non-finite
+    points (and non-finite times) -> Ring FALS on all finite points (when `compute_normals`) -> shift the
+    offsets if the header stamp was at the scan end -> drop points closer than `blind` (and points exactly
+    at the origin, the invalid returns of organised clouds, counted with them) or farther than `max_range`
+    -> keep every `point_filter_num`-th point of each ring -> sort by time.
     Points without a normal are kept (and counted); the reference drops them.
     """
     pts = np.ascontiguousarray(scan.points, dtype=np.float64)
@@ -109,6 +109,9 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     ring_ = _field(scan.ring, "ring", np.int64)
     inten = _field(scan.intensity, "intensity", np.float32)
 
+    if time_ is not None and time_from_azimuth and not deskewed and n > 1 and _constant(time_):
+        _warn_once("constant_time", "the cloud's time field holds one value for every point: treated as absent")
+        time_ = None
     need_time = time_ is None and time_from_azimuth and not deskewed and n > 0
     angles = scan_angles(pts) if (ring_ is None or need_time) else None  # shared by both recoveries
     if ring_ is None:
@@ -175,6 +178,20 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     return PreprocessedScan(points=out_p, times=t, normals=normals, intensity=out_int,
                             ring=out_ring, scan_duration=scan_duration, has_time=has_time,
                             stamp_shift=shift, counters=counters)
+
+
+@njit(cache=True, nogil=True)
+def _constant(t):
+    """True when every finite value of t is the same (and there is one): a time field a driver left unfilled."""
+    first = np.nan
+    for i in range(t.shape[0]):
+        v = t[i]
+        if np.isfinite(v):
+            if first != first:
+                first = v
+            elif v != first:
+                return False
+    return first == first
 
 
 @njit(cache=True, nogil=True)
