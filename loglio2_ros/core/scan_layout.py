@@ -4,9 +4,9 @@
   row-major as Ouster / organised drivers publish it, or column-major as a Velodyne firing sequence),
   accepted only when every row's elevations cluster; or of a cloud ordered ring by ring with the invalid
   returns left out (a row ends where the azimuth falls back by half a turn); otherwise by clustering the
-  elevation angles
-  atan2(z, hypot(x, y)) with a 1-D histogram: one peak per beam, boundaries at the valleys between peaks,
-  so unevenly spaced heads (HDL-64E-like) keep one row per laser.
+  elevation angles seen from the beams' common origin (its height found from the data) with a 1-D
+  histogram: one peak per beam, boundaries at the valleys between peaks, so unevenly spaced heads
+  (HDL-64E-like) keep one row per laser.
 - Per-point times: from the azimuth and the scan rate (as FAST-LIO does for clouds without a time field),
   t = phase / (2 pi scan_rate), the phase measured in the rotation direction from the azimuth of the first
   point of the cloud. The rotation direction is read from the cloud order (consecutive points of one ring);
@@ -151,53 +151,59 @@ def rings_from_order(points, n_rings, angles=None):
 
 
 @njit(cache=True, nogil=True)
-def _sweep_rows(az, row, phase):
+def _sweep_rows(az, row):
     """Rows of a cloud ordered ring by ring (each ring one sweep): a new row starts where the azimuth phase,
     measured from the first valid point in the direction of the median step, falls back by more than half a
-    turn. row[i] = -1 and phase[i] = NaN for invalid points. Returns the number of rows."""
+    turn. row[i] = -1 for invalid points (NaN azimuth). Returns (rows, valid points in rows whose phase spans
+    at least half a turn, valid points); (0, 0, valid) when the direction cannot be told."""
     n = az.shape[0]
-    steps = np.empty(n)
-    k = 0
+    votes = 0  # sign of the median step between consecutive valid points
+    n_valid = 0
     prev = np.nan
     for i in range(n):
         a = az[i]
         if not np.isfinite(a):
             continue
+        n_valid += 1
         if np.isfinite(prev):
             d = a - prev
             d -= _TWO_PI * math.floor((d + math.pi) / _TWO_PI)
-            steps[k] = d
-            k += 1
+            votes += 1 if d > 0.0 else (-1 if d < 0.0 else 0)
         prev = a
-    if k < 16:
-        return 0
-    npos = 0
-    for j in range(k):
-        npos += 1 if steps[j] > 0.0 else (-1 if steps[j] < 0.0 else 0)
-    if npos == 0:
-        return 0
-    sign = 1.0 if npos > 0 else -1.0  # the sign of the median step
+    if n_valid < 16 or votes == 0:
+        return 0, 0, n_valid
+    sign = 1.0 if votes > 0 else -1.0
     n_rows = 0
+    n_long = 0
     a0 = np.nan
     last = 0.0
+    lo = 0.0
+    hi = 0.0
+    cnt = 0
     for i in range(n):
         a = az[i]
         if not np.isfinite(a):
             row[i] = -1
-            phase[i] = np.nan
             continue
         if not np.isfinite(a0):
             a0 = a
-            n_rows = 1
-            last = 0.0
         p = sign * (a - a0)
         p -= _TWO_PI * math.floor(p / _TWO_PI)  # in [0, 2 pi)
-        if p < last - math.pi:
+        if n_rows == 0 or p < last - math.pi:  # a new row: close the last one
+            if n_rows > 0 and hi - lo >= math.pi:
+                n_long += cnt
             n_rows += 1
+            lo = p
+            hi = p
+            cnt = 0
+        lo = min(lo, p)
+        hi = max(hi, p)
+        cnt += 1
         row[i] = n_rows - 1
-        phase[i] = p
         last = p
-    return n_rows
+    if n_rows > 0 and hi - lo >= math.pi:
+        n_long += cnt
+    return n_rows, n_long, n_valid
 
 
 def rings_from_sweeps(points, n_rings, angles=None):
@@ -211,19 +217,9 @@ def rings_from_sweeps(points, n_rings, angles=None):
     to cluster. angles: `scan_angles(points)`.
     """
     az, el = angles if angles is not None else scan_angles(points)
-    n = az.shape[0]
-    row = np.empty(n, dtype=np.int64)
-    phase = np.empty(n)
-    n_rows = _sweep_rows(az, row, phase)
-    if n_rows < 2 or n_rows > int(n_rings):
-        return None
-    ok = row >= 0
-    r, p = row[ok], phase[ok]
-    lo = np.full(n_rows, np.inf)
-    hi = np.full(n_rows, -np.inf)
-    np.minimum.at(lo, r, p)
-    np.maximum.at(hi, r, p)
-    if np.count_nonzero((hi - lo)[r] >= math.pi) < _ORDER_INLIERS * r.size:
+    row = np.empty(az.shape[0], dtype=np.int64)
+    n_rows, n_long, n_valid = _sweep_rows(az, row)
+    if n_rows < 2 or n_rows > int(n_rings) or n_long < _ORDER_INLIERS * n_valid:
         return None
     return _rank_rows(row, el, n_rows, strict=False)
 
