@@ -151,11 +151,12 @@ def rings_from_order(points, n_rings, angles=None):
 
 
 @njit(cache=True, nogil=True)
-def _sweep_rows(az, row):
+def _sweep_rows(az, row, max_rows):
     """Rows of a cloud ordered ring by ring (each ring one sweep): a new row starts where the azimuth phase,
     measured from the first valid point in the direction of the median step, falls back by more than half a
     turn. row[i] = -1 for invalid points (NaN azimuth). Returns (rows, valid points in rows whose phase spans
-    at least half a turn, valid points); (0, 0, valid) when the direction cannot be told."""
+    at least half a turn, valid points); (0, 0, valid) when the direction cannot be told; stops (row
+    unfinished) once there are more than max_rows rows."""
     n = az.shape[0]
     votes = 0  # sign of the median step between consecutive valid points
     n_valid = 0
@@ -193,6 +194,8 @@ def _sweep_rows(az, row):
             if n_rows > 0 and hi - lo >= math.pi:
                 n_long += cnt
             n_rows += 1
+            if n_rows > max_rows:
+                return n_rows, n_long, n_valid
             lo = p
             hi = p
             cnt = 0
@@ -218,7 +221,7 @@ def rings_from_sweeps(points, n_rings, angles=None):
     """
     az, el = angles if angles is not None else scan_angles(points)
     row = np.empty(az.shape[0], dtype=np.int64)
-    n_rows, n_long, n_valid = _sweep_rows(az, row)
+    n_rows, n_long, n_valid = _sweep_rows(az, row, int(n_rings))
     if n_rows < 2 or n_rows > int(n_rings) or n_long < _ORDER_INLIERS * n_valid:
         return None
     return _rank_rows(row, el, n_rows, strict=False)
@@ -252,7 +255,7 @@ def _sharpness(points, idx, h, width):
     return s
 
 
-def beam_origin_height(points, valid, spacing, max_offset=0.5, n_sample=4000):
+def beam_origin_height(points, valid, spacing, max_offset=0.5, n_sample=2000):
     """Height h of the beams' common origin above the frame origin, from the data: the h in
     [-max_offset, max_offset] m whose elevations atan2(z - h, hypot(x, y)) cluster tightest (a coarse grid of
     5 cm, then 5 mm around the best), on at most n_sample points. 0 unless it sharpens the histogram by 5 %.
