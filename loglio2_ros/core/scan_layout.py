@@ -88,21 +88,6 @@ def _row_means(row, el, n_rows):
     return cnt, acc, tm
 
 
-@njit(cache=True, nogil=True)
-def _inliers(row, el, mean, tol):
-    """Valid points within tol[row] of their row's mean elevation, and the number of valid points."""
-    k = 0
-    m = 0
-    for i in range(row.shape[0]):
-        e = el[i]
-        if np.isfinite(e):
-            m += 1
-            g = row[i]
-            if abs(e - mean[g]) < tol[g]:
-                k += 1
-    return k, m
-
-
 def _rank_rows(row, el, n_rows, strict=True):
     """Ring of every point: its row renumbered by the row's elevation (0 = lowest), or None when two rows share
     it or (strict) fewer than 90 % of the points lie within half the spacing to the nearer neighbouring row of
@@ -121,8 +106,9 @@ def _rank_rows(row, el, n_rows, strict=True):
         hi = np.where(pos < srt.size - 1, srt[np.minimum(pos + 1, srt.size - 1)], np.inf)
         tol = np.zeros(n_rows)
         tol[idx] = 0.5 * np.minimum(m - lo, hi - m)
-        k, n_valid = _inliers(row, el, mean, tol)
-        if k < _ORDER_INLIERS * n_valid:
+        ok = np.isfinite(el)
+        r = row[ok]
+        if np.count_nonzero(np.abs(el[ok] - mean[r]) < tol[r]) < _ORDER_INLIERS * r.size:
             return None
     rank = np.full(n_rows + 1, -1, dtype=np.int64)  # the last entry: invalid points
     rank[idx[np.argsort(m)]] = np.arange(idx.size)
@@ -228,16 +214,6 @@ def rings_from_sweeps(points, n_rings, angles=None):
 
 
 @njit(cache=True, nogil=True)
-def _elevations_at(points, idx, h, out):
-    """out[k] = atan2(z - h, hypot(x, y)) of points[idx[k]]: elevations seen from (0, 0, h)."""
-    for k in range(idx.shape[0]):
-        i = idx[k]
-        x = points[i, 0]
-        y = points[i, 1]
-        out[k] = _atan2_fast(points[i, 2] - h, math.sqrt(x * x + y * y))
-
-
-@njit(cache=True, nogil=True)
 def _sharpness(points, idx, h, width):
     """Sum of the squared counts of a histogram (bins of `width` rad) of the elevations seen from (0, 0, h): the
     larger, the tighter the beams' clusters."""
@@ -301,8 +277,9 @@ def rings_from_elevation(points, n_rings, bins_per_spacing=16, angles=None):
         return out
     lo, hi = np.quantile(e[:: max(1, e.size // 20000)], (0.001, 0.999))
     h = beam_origin_height(points, ok, (hi - lo) / (n_rings - 1))
-    if h != 0.0:
-        _elevations_at(np.ascontiguousarray(points, dtype=np.float64), np.flatnonzero(ok), h, e)
+    if h != 0.0:  # the elevations seen from (0, 0, h)
+        p = np.asarray(points, dtype=np.float64)[ok]
+        e = np.arctan2(p[:, 2] - h, np.hypot(p[:, 0], p[:, 1]))
     lo, hi = float(e.min()), float(e.max())
     width = (hi - lo) / (n_rings - 1) / float(bins_per_spacing)
     nb = int((hi - lo) / width) + 3
