@@ -34,7 +34,9 @@ class _TableModel(sim_lidar.LidarModel):
 
 
 def _hdl64(layout, duration):
-    model = _TableModel("hdl64-uneven", 64, -24.9, 2.0, 2000, table=tuple(HDL64_EL), max_range=120.0, layout=layout)
+    order = "ring" if layout == "ouster" else "column"  # the drivers' point orders: laser by laser, column by column
+    model = _TableModel("hdl64-uneven", 64, -24.9, 2.0, 2000, table=tuple(HDL64_EL), max_range=120.0, layout=layout,
+                        order=order)
     mp = pytest.MonkeyPatch()
     mp.setitem(sim_lidar.MODELS, "hdl64-uneven", model)
     try:
