@@ -58,7 +58,24 @@
       max_velocity: 50.0
       degeneracy_threshold: 0.01
       degeneracy_suppress: 0.003
-      degeneracy_align: 1.0
+    startup:
+      zero_velocity_updates: true
+      zupt_sigma: 0.01
+      zupt_motion: 0.05
+      zupt_max_displacement: 0.1
+      zupt_max_time: 10.0
+      imu_motion_gyro: 0.05
+      imu_motion_acc: 0.02
+    axis_features:
+      enable: true
+      normal_min: 0.6
+      max_candidates: 400
+      radius: 0.5
+      neighbors: 20
+      min_neighbors: 6
+      normal_agree: 0.7
+      thickness: 0.03
+      max_points: 20000
     publish:
       path_en: true
       scan_publish_en: true

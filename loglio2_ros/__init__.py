@@ -3,7 +3,16 @@ import os as _os
 
 __version__ = "0.1.0"
 
-# numba's parallel kernels (Ring FALS, association, covariances, plane refits) run on the OpenMP pool; libgomp's
-# default spin-waiting makes two threads slower than one on a shared 2-core machine. Set before numba starts the
-# pool; an explicit OMP_WAIT_POLICY in the environment wins.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+def prepare_process() -> None:
+    """Process set-up for the entry points that run the pipeline (the CLI's commands, the node's `main`); importing
+    the package changes nothing.
+
+    - OMP_WAIT_POLICY=PASSIVE unless the environment sets it: numba's parallel kernels run on libgomp's pool,
+      whose default spin-waiting makes two threads slower than one on a shared core; set before the pool starts.
+    - `warmup.start_background_warmup()`: with a cold numba cache, a helper process compiles kernels meanwhile.
+    """
+    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from loglio2_ros.warmup import start_background_warmup
+
+    start_background_warmup()

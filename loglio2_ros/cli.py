@@ -25,6 +25,7 @@ EXAMPLES = """examples:
 SCENES = ("street", "indoor", "campus", "tunnel")
 LIDARS = ("hdl32", "vlp16", "os1-64")
 MODES = ("loglio2", "log2i", "pvlio")
+PIPELINE_COMMANDS = ("demo", "replay", "bench")  # they run the pipeline: `prepare_process` first
 
 
 def _add_sim_args(p: argparse.ArgumentParser, duration: float) -> None:
@@ -123,6 +124,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.command in PIPELINE_COMMANDS:
+        from loglio2_ros import prepare_process
+
+        prepare_process()
     try:
         return _dispatch(args, parser)
     except KeyboardInterrupt:

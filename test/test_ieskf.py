@@ -49,7 +49,7 @@ def _measure(points_body, normals, centers, sigma=0.02):
     def fn(x):
         H = ieskf.point_to_plane_jacobian(x.R, points_body, normals)
         z = -_h(x.R, x.p, points_body, normals, centers)
-        return H, z, np.full(z.shape[0], 1.0 / sigma ** 2)
+        return ieskf.Measurement(H, z, np.full(z.shape[0], 1.0 / sigma ** 2))
     return fn
 
 
@@ -117,12 +117,12 @@ def test_update_equals_dense_kalman_map_step():
     # one iteration from the prior
     x1, P1, info = ieskf.iterated_update(prior, P, fn, max_iter=1)
     assert info["n_suppressed"] == 0  # well-conditioned: the default degeneracy handling is inactive
-    xd, Pd = _dense_step(prior, prior, P, *fn(prior))
+    xd, Pd = _dense_step(prior, prior, P, *fn(prior)[:3])
     assert np.abs(x1.boxminus(xd)).max() < 1e-8
     assert np.abs(P1 - Pd).max() < 1e-8 * np.abs(Pd).max()
     # two iterations: the second linearises away from the prior (dx != 0, J != I)
     x2, P2, _ = ieskf.iterated_update(prior, P, fn, max_iter=2, eps=0.0)
-    xd2, Pd2 = _dense_step(xd, prior, P, *fn(xd))
+    xd2, Pd2 = _dense_step(xd, prior, P, *fn(xd)[:3])
     assert np.abs(x2.boxminus(xd2)).max() < 1e-8
     assert np.abs(P2 - Pd2).max() < 1e-8 * np.abs(Pd2).max()
 
@@ -182,7 +182,7 @@ def test_points_vanishing_mid_iteration_keep_last_linearisation():
 
     def fading(x):
         n[0] += 1
-        return full(x) if n[0] == 1 else (np.empty((0, 6)), np.empty(0), np.empty(0))
+        return full(x) if n[0] == 1 else ieskf.Measurement(np.empty((0, 6)), np.empty(0), np.empty(0))
 
     x, P2, info = ieskf.iterated_update(prior, P, fading, max_iter=4, eps=1e-12)
     x1, P1, _ = ieskf.iterated_update(prior, P, full, max_iter=1)
@@ -196,19 +196,21 @@ def test_invalid_rows_are_dropped_and_counted():
     fn = _measure(pb, nn, qq)
 
     def dirty(x):
-        H, z, r = fn(x)
+        H, z, r, _, _ = fn(x)
         H, z, r = H.copy(), z.copy(), r.copy()
         z[0] = np.nan
         r[1] = 0.0
         H[2, 4] = np.inf
-        return H, z, r
+        return ieskf.Measurement(H, z, r)
 
     def clean(x):
-        H, z, r = fn(x)
-        return H[3:], z[3:], r[3:]
+        H, z, r, _, _ = fn(x)
+        return ieskf.Measurement(H[3:], z[3:], r[3:])
 
     with pytest.raises(ValueError):
-        ieskf.iterated_update(prior, P, lambda x: (np.zeros((10, 18)), np.zeros(10), np.ones(10)))
+        ieskf.iterated_update(prior, P, lambda x: ieskf.Measurement(np.zeros((10, 18)), np.zeros(10), np.ones(10)))
+    with pytest.raises(TypeError):  # one typed value, not a tuple
+        ieskf.iterated_update(prior, P, lambda x: tuple(fn(x))[:3])
     xa, Pa, ia = ieskf.iterated_update(prior, P, dirty, max_iter=3)
     xb, Pb, _ = ieskf.iterated_update(prior, P, clean, max_iter=3)
     assert ia["n_invalid"] == 3 * ia["iterations"] and ia["effective"] == pb.shape[0] - 3
@@ -297,7 +299,7 @@ def _degenerate_linear_problem(rng, mix=0.0):
     z0 = 0.02 * rng.normal(size=m) + 0.01  # noisy and biased
 
     def fn(x):
-        return H, z0 - H @ x.boxminus(prior)[:6], r_inv
+        return ieskf.Measurement(H, z0 - H @ x.boxminus(prior)[:6], r_inv)
     return prior, P, H, r_inv, z0, fn
 
 

@@ -246,16 +246,6 @@ def test_static_initialisation_m_s2_and_g(unit, caplog):
     assert P[6, 6] >= 1.0  # a static-looking IMU does not prove v = 0 (constant velocity looks the same)
 
 
-def test_fast_lio_world_option():
-    rng = np.random.default_rng(12)
-    R_true = so3.exp(np.radians([-8.0, 4.0, 0.0]))
-    res = imu.static_initialize(_static_batch(rng, R_true, np.zeros(3)), align_gravity=False, reference_cov=True)
-    np.testing.assert_allclose(res.state.R, np.eye(3))
-    np.testing.assert_allclose(res.state.g, -(R_true.T @ [0, 0, G]), atol=5e-3)
-    assert np.linalg.norm(res.state.g) == pytest.approx(G)
-    np.testing.assert_allclose(np.diag(res.P)[[0, 3, 6, 9, 12, 15]], [1, 1, 1, 1e-4, 1e-3, 1e-5])
-
-
 def test_moving_start_warns_and_stays_finite(caplog):
     mo = Motion(w0=(0.5, 0.3, 1.2), amp=(3.0, 2.0, 0.5), freq=(3.0, 2.5, 4.0))
     batch = mo.imu(0.005 * np.arange(40))

@@ -86,7 +86,7 @@ def test_bad_imu_samples_are_dropped_and_counted(short_rec):
     assert p.counters["imu_dropped_nan"] == 1
     assert p.counters["imu_dropped_out_of_order"] == 2
     assert p.counters["imu_dropped_saturated"] == 1
-    assert len(p._imu_t) == 2
+    assert p.sync.n_imu == 2
 
 
 def test_looped_recording_resets_once_and_recovers(short_rec):
@@ -166,7 +166,7 @@ def test_bad_stamp_scans_dropped_counted_and_warned_once(short_rec, caplog):
     assert p.counters["scans_skipped_bad_stamp"] == 3
     lines = [r for r in caplog.records if "scans_skipped_bad_stamp" in r.getMessage()]
     assert len(lines) == 1 and lines[0].levelno == logging.WARNING
-    assert p.counters["resets"] == 0 and len(p._scans) == 0
+    assert p.counters["resets"] == 0 and len(p.sync) == 0
 
 
 def test_scan_order_and_outage_counters_always_in_the_summary(short_rec):
@@ -234,3 +234,51 @@ def test_registered_clouds_carry_the_input_intensity(short_rec):
         assert np.count_nonzero(cnt[g] >= 2) > 100  # many voxels really average several points
         checked += 1
     assert checked >= 3
+
+
+def test_the_measurement_gates_with_the_propagated_covariance(short_rec, monkeypatch):
+    """The association gate and the axis-feature gate use the covariance of the propagated prior, the one the
+    iterated update starts from (eq. (23): the pose uncertainty of the point being associated), not the previous
+    scan's posterior."""
+    from loglio2_ros.core import estimator
+
+    seen = []
+    real_measurement, real_update = estimator.Estimator._measurement, estimator.ieskf.iterated_update
+
+    def measurement(self, *args, P_gate):
+        seen.append({"gate": P_gate.copy(), "posterior": self.P.copy()})
+        return real_measurement(self, *args, P_gate=P_gate)
+
+    def update(state, P, measure, **kw):
+        seen[-1]["prior"] = P.copy()
+        return real_update(state, P, measure, **kw)
+
+    monkeypatch.setattr(estimator.Estimator, "_measurement", measurement)
+    monkeypatch.setattr(estimator.ieskf, "iterated_update", update)
+    cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))
+    _feed(Pipeline(cfg), short_rec)
+    assert len(seen) > 10
+    for s in seen:
+        np.testing.assert_array_equal(s["gate"], s["prior"])
+    # propagation grows the pose blocks: the gate is wider than with the previous posterior
+    assert all(np.trace(s["gate"][:3, :3]) > np.trace(s["posterior"][:3, :3]) for s in seen)
+
+
+def test_check_normal_reaches_the_map():
+    assert Pipeline(Config()).voxel_map.check_normal is True
+    assert Pipeline(Config.from_flat({"normal.check_normal": False})).voxel_map.check_normal is False
+
+
+def test_the_pipeline_starts_no_process_and_the_import_changes_no_environment(monkeypatch):
+    """Warm-up and process settings are the entry points' business (`loglio2_ros.prepare_process`)."""
+    import subprocess
+    import sys
+
+    from loglio2_ros import warmup
+
+    monkeypatch.setattr(warmup, "start_background_warmup", lambda: pytest.fail("Pipeline() started the warm-up"))
+    Pipeline(Config())
+    code = ("import os\nos.environ.pop('OMP_WAIT_POLICY', None)\nimport loglio2_ros.core.odometry\n"
+            "print(os.environ.get('OMP_WAIT_POLICY'))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "None"

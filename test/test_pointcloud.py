@@ -96,7 +96,7 @@ def test_layout_round_trip_rosbags(layout, unit, t_tol):
     assert scan.stamp == pytest.approx(STAMP_S + 0.5, abs=1e-6)
     assert scan.frame_id == "lidar"
     if layout == "livox":
-        assert scan.meta["tag"].dtype == np.uint8
+        assert scan.tag.dtype == np.uint8
 
 
 def test_driver_dtypes_are_exact():
@@ -186,7 +186,7 @@ def test_organised_cloud_with_padded_rows(row_pad):
     scan = pc.pointcloud2_to_scan(msg)
     np.testing.assert_array_equal(scan.points, pts.astype(np.float32))
     np.testing.assert_array_equal(scan.ring, ring)
-    assert scan.time_unit == "ns" and scan.meta["lidar_type"] == "ouster"
+    assert scan.time_unit == "ns" and scan.lidar_type == "ouster"
     np.testing.assert_allclose(scan.time, t_ns * 1e-9, atol=1e-12)
 
 
@@ -244,18 +244,18 @@ def test_scan_offsets_in_every_unit(unit, per_s):
     s = pc.pointcloud2_to_scan(msg)
     assert s.time_unit == unit
     np.testing.assert_allclose(s.time, t, atol=1e-12)
-    assert "time_unit_detected" not in s.meta
-    # forcing a unit overrides detection; the meta says what the spread looked like
+    assert s.time_unit_detected is None
+    # forcing a unit overrides detection; time_unit_detected says what the spread looked like
     s2 = pc.pointcloud2_to_scan(msg, time_unit="s")
     np.testing.assert_allclose(s2.time, t * per_s)
-    assert s2.time_unit == "s" and s2.meta["time_unit_detected"] == unit
+    assert s2.time_unit == "s" and s2.time_unit_detected == unit
     s3 = pc.pointcloud2_to_scan(msg, time_unit=unit)  # forced to what it is: no disagreement
     np.testing.assert_allclose(s3.time, t, atol=1e-12)
-    assert "time_unit_detected" not in s3.meta
+    assert s3.time_unit_detected is None
     # values that say nothing about their unit (all equal; or a handful of points) contradict no forced unit
     for n_pts, tt in ((500, np.zeros(500)), (20, t[:20] * per_s)):
         m = packed_msg({"x": pts[:n_pts, 0], "y": pts[:n_pts, 1], "z": pts[:n_pts, 2], "time": tt}, fields, 24)
-        assert "time_unit_detected" not in pc.pointcloud2_to_scan(m, time_unit="ns" if unit != "ns" else "s").meta
+        assert pc.pointcloud2_to_scan(m, time_unit="ns" if unit != "ns" else "s").time_unit_detected is None
 
 
 def _time_msg(values, stamp=STAMP, dt=8):
@@ -269,12 +269,12 @@ def test_absolute_stamps_relative_to_header():
     t = np.linspace(0, 0.1, 200)
     # epoch seconds starting 30 ms after the header stamp
     s = pc.pointcloud2_to_scan(_time_msg(STAMP_S + 0.03 + t))
-    assert s.time_unit == "absolute" and s.meta["time_reference"] == "header"
+    assert s.time_unit == "absolute" and s.time_reference == "header"
     assert s.stamp == pytest.approx(STAMP_S, abs=1e-9)
     np.testing.assert_allclose(s.time, 0.03 + t, atol=5e-7)
     # epoch nanoseconds (Livox)
     s = pc.pointcloud2_to_scan(_time_msg((STAMP_S + 0.03 + t) * 1e9))
-    assert s.time_unit == "absolute" and s.meta["time_field_unit"] == "ns"
+    assert s.time_unit == "absolute" and s.time_field_unit == "ns"
     np.testing.assert_allclose(s.time, 0.03 + t, atol=1e-6)
     # header at the end of the sweep: the scan starts at the first point
     s = pc.pointcloud2_to_scan(_time_msg(STAMP_S - 0.1 + t))
@@ -285,7 +285,7 @@ def test_absolute_stamps_relative_to_header():
 def test_absolute_stamps_far_from_header_use_minimum():
     t = np.linspace(0, 0.1, 200)
     s = pc.pointcloud2_to_scan(_time_msg((STAMP_S + 50.0 + t) * 1e9))
-    assert s.meta["time_reference"] == "min"
+    assert s.time_reference == "min"
     assert s.stamp == pytest.approx(STAMP_S, abs=1e-9)
     np.testing.assert_allclose(s.time, t, atol=1e-6)
 

@@ -20,21 +20,26 @@ def _rows(rng, m=400):
     return H, rng.normal(size=m), rng.uniform(1.0, 2.0, m)
 
 
-def test_align_limits_match_no_suppression_and_truncation():
-    """align=0 keeps A, b; align=1 equals the eigen truncation; the weak direction carries nothing."""
+def test_suppression_is_the_eigen_truncation():
+    """Without kept rows the suppression is the eigen truncation: the weak direction carries nothing; rows kept
+    (flagged) keep their information along it."""
     rng = np.random.default_rng(3)
     H, z, r = _rows(rng)
     H[:5, 0] = 1e-3
     A = H.T @ (r[:, None] * H)
     b = H.T @ (r * z)
-    A0, b0, n0, _ = ieskf._suppress_weak_directions(A, b, 1e-2, H, z, r, 0.0)
-    assert n0 == 1 and np.allclose(A0, A, atol=1e-10) and np.allclose(b0, b, atol=1e-10)
-    A1, b1, n1, k1 = ieskf._suppress_weak_directions(A, b, 1e-2, H, z, r, 1.0)
+    A1, b1, n1, k1 = ieskf._suppress_weak_directions(A, b, 1e-2, H, z, r)
     d = ieskf._lever_scale(A)
     lam, V = np.linalg.eigh(A * d[:, None] * d[None, :])
     w = V[:, 0] * d  # the weak direction as a perturbation in the original coordinates
     assert n1 == 1 and k1 == 0
     assert abs(w @ A1 @ w) < 1e-9 * np.abs(A).max() and abs(w @ b1) < 1e-9 * np.abs(b).max()
+    keep = np.zeros(H.shape[0], dtype=bool)
+    keep[:5] = True
+    Ak, _, nk, kk = ieskf._suppress_weak_directions(A, b, 1e-2, H, z, r, keep=keep)
+    Hk = H[:5]
+    w_kept = w @ (Hk.T @ (r[:5, None] * Hk)) @ w  # the kept rows' information along w, and only theirs
+    assert nk == 1 and kk == 5 and w_kept > 0 and abs(w @ Ak @ w - w_kept) < 1e-9 * w_kept
 
 
 def _prior(rng):
@@ -86,7 +91,7 @@ def _axis_problem(rng, n_aligned):
 
     def fn(x, flag=True):
         z = z0 - H @ x.boxminus(prior)[:6]
-        return (H, z, r_inv, aligned) if flag else (H, z, r_inv)
+        return ieskf.Measurement(H, z, r_inv, aligned if flag else None)
     return prior, P, H, r_inv, z0, aligned, fn
 
 
@@ -161,7 +166,7 @@ def test_weak_axis_hysteresis_holds_a_marginal_axis():
     z0 = 0.02 * rng.normal(size=m) + 0.3 * H[:, 0]  # the rows say: 0.3 m further along x
 
     def fn(x):
-        return H, z0 - H @ x.boxminus(prior)[:6], r_inv
+        return ieskf.Measurement(H, z0 - H @ x.boxminus(prior)[:6], r_inv)
     x0, _, i0 = ieskf.iterated_update(prior, P, fn, max_iter=1, suppress_ratio=ratio)
     x1, P1, i1 = ieskf.iterated_update(prior, P, fn, max_iter=1, suppress_ratio=ratio, hold_axes=x_ax)
     H18 = np.zeros((m, 18))
@@ -179,14 +184,16 @@ def test_axis_feature_planes_against_brute_force():
     """Local planes of the feature map: an end face (thin, along the axis' normal) gives the plane of a
     brute-force PCA of its neighbours, and the residual of a point off it; a query whose normal disagrees
     (a wall) gets none."""
-    from loglio2_ros.core.odometry import FEATURE_RADIUS, _AxisFeatures
+    from loglio2_ros.core.axis_features import AxisFeatureMap
+    from loglio2_ros.core.config import AxisFeaturesConfig
 
     rng = np.random.default_rng(11)
     n = 400
     face = np.c_[12.0 + 0.005 * rng.normal(size=n), rng.uniform(3.85, 4.0, n), rng.uniform(0.6, 2.2, n)]
     nrm = np.tile([-1.0, 0.0, 0.0], (n, 1)) + 0.05 * rng.normal(size=(n, 3))
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    fm = _AxisFeatures()
+    cfg = AxisFeaturesConfig()
+    fm = AxisFeatureMap(cfg)
     fm.add(face, nrm, np.zeros(3), 100.0)
     q = np.array([[12.07, 3.92, 1.4], [12.0, 3.9, 1.0], [12.0, 3.95, 1.8]])
     nq = np.array([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -195,7 +202,7 @@ def test_axis_feature_planes_against_brute_force():
     for i in (0, 1):
         d = np.linalg.norm(face - q[i], axis=1)
         nb = np.argsort(d)[:20]
-        nb = nb[d[nb] <= FEATURE_RADIUS]
+        nb = nb[d[nb] <= cfg.radius]
         c = face[nb].mean(axis=0)
         u = np.linalg.eigh(np.cov((face[nb] - c).T, bias=True))[1][:, 0]
         u *= np.sign(u @ nq[i])
@@ -227,7 +234,7 @@ def test_static_identical_scans_do_not_drift():
 def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
     """The hysteresis hold outlives a scan without an update (no effective points): the next update still sees
     the axis the last real update found weak; a real update replaces it as before."""
-    from loglio2_ros.core import odometry
+    from loglio2_ros.core import estimator, odometry
     from loglio2_ros.core.config import Config
     from loglio2_ros.sim import generate
 
@@ -247,7 +254,7 @@ def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
             return args[0], args[1], {**info, "skipped": True, "weak_axes": np.zeros((0, 3))}
         return state, P, info
 
-    monkeypatch.setattr(odometry.ieskf, "iterated_update", update)
+    monkeypatch.setattr(estimator.ieskf, "iterated_update", update)
     n_scans = 0
     for _, kind, j in events:
         if kind == 0:
@@ -259,11 +266,11 @@ def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
             n_scans += 1
             if mode["skip"]:
                 break
-            if pipe._weak_axes.shape[0] and n_scans > 5:
-                held = pipe._weak_axes.copy()
+            if pipe.estimator.weak_axes.shape[0] and n_scans > 5:
+                held = pipe.estimator.weak_axes.copy()
                 mode["skip"] = True  # the next update reports skipped
     assert mode["skip"], "the tunnel never reported a weak axis"
-    np.testing.assert_array_equal(pipe._weak_axes, held)  # kept through the skipped update
+    np.testing.assert_array_equal(pipe.estimator.weak_axes, held)  # kept through the skipped update
     np.testing.assert_array_equal(seen_holds[-1], held)  # and it was the hold the skipped update was given
     assert abs(abs(held[0, 0]) - 1.0) < 0.05  # the tunnel axis (x)
 

@@ -128,13 +128,13 @@ def _world_fd(pl, cov_l, R, p, R_LI, t_LI, P):
     return J @ S @ J.T
 
 
-def test_world_covariance_matches_finite_differences_and_bug_flag():
+def test_world_covariance_matches_finite_differences():
     rng = np.random.default_rng(2)
     n = 20
     pl = rng.normal(size=(n, 3)) * 15
     covs = point_covariance(pl, SD, SW)
     R = so3.exp(rng.normal(size=3))
-    p = np.array([120.0, -80.0, 5.0])  # far from the origin: the reference bug then matters
+    p = np.array([120.0, -80.0, 5.0])  # far from the origin: the lever arm is the LiDAR-frame point, not p
     R_LI = so3.exp(0.1 * rng.normal(size=3))
     t_LI = np.array([0.27, -0.001, 0.18])
     L = rng.normal(size=(12, 12)) * 1e-3
@@ -146,11 +146,4 @@ def test_world_covariance_matches_finite_differences_and_bug_flag():
     for i in range(n):
         ref = _world_fd(pl[i], covs[i], R, p, R_LI, t_LI, P)
         assert np.allclose(got[i], ref, rtol=1e-6, atol=1e-12)
-    bug = world_covariance(pl, covs, R, p, R_LI, t_LI, P[3:6, 3:6], P[0:3, 0:3], P[9:12, 9:12], P[6:9, 6:9],
-                           reference_world_point_bug=True)
-    pw = (R @ (R_LI @ pl.T + t_LI[:, None])).T + p
-    for i in range(3):  # the bug is the same formula evaluated with the world point as p_L
-        ref = _world_fd(pw[i], covs[i], R, p, R_LI, t_LI, P)
-        assert np.allclose(bug[i], ref, rtol=1e-6, atol=1e-12)
-    assert np.all(np.trace(bug, axis1=1, axis2=2) > 2 * np.trace(got, axis1=1, axis2=2))
 

@@ -23,6 +23,8 @@ from loglio2_ros.core.odometry import STAGES
 
 _WARMUP_SNIPPET = """
 import json
+from loglio2_ros import prepare_process
+prepare_process()  # as the entry points do: the background warm-up helper on a cold cache
 from loglio2_ros.bench.pipeline import warmup_seconds
 seconds, kernels = warmup_seconds(per_kernel=True)
 print(json.dumps({"seconds": seconds, "kernels": kernels}))

@@ -211,8 +211,8 @@ class Odometry:
     undistort: bool = field(default=True, metadata=_meta("motion-compensate each sweep with the IMU"))
     init_time: float = field(default=0.0, metadata=_meta(
         "static initialisation window: while the IMU stays at rest it is averaged this long (s) before the filter "
-        "starts (a longer mean gives a better gravity direction: 1.5 s brings a 30 s simulated tunnel from 5.8 m "
-        "to 1.0 m ATE); scans meanwhile have no pose and are counted in scans_init_wait; motion seen by the IMU "
+        "starts (a longer mean gives a better gravity direction, which matters along an axis without LiDAR "
+        "information); scans meanwhile have no pose and are counted in scans_init_wait; motion seen by the IMU "
         "ends the window at once. 0: start as soon as odometry.init_imu_samples are in (the reference)",
         _range(0.0, 60.0)))
     init_imu_samples: int = field(default=20, metadata=_meta("IMU samples averaged at the static initialisation",
@@ -233,9 +233,47 @@ class Odometry:
     degeneracy_suppress: float = field(default=0.003, metadata=_meta(
         "directions of the (lever-arm normalised) information below this fraction of the strongest are left to the "
         "IMU prediction (degeneracy-aware update); 0 gives the plain iEKF", _range(0.0, 1.0)))
-    degeneracy_align: float = field(default=1.0, metadata=_meta(
-        "along those weak directions only points whose Jacobian points into them (|H_j w| >= this x |H_j|, lever-arm "
-        "normalised; e.g. a cabinet's end face in a tunnel) keep their information; 1 keeps none", _range(0.0, 1.0)))
+
+
+@dataclass
+class StartupConfig:
+    """Start-up at rest (`core/startup.py`; no FAST-LIO / LOG-LIO2 equivalent): zero-velocity updates until the
+    sensor moves, and what ends the rest."""
+    zero_velocity_updates: bool = field(default=True, metadata=_meta(
+        "a v = 0 pseudo-measurement per scan while the sensor is at rest after the start"))
+    zupt_sigma: float = field(default=0.01, metadata=_meta("standard deviation of the v = 0 pseudo-measurement (m/s)",
+                                                           _positive))
+    zupt_motion: float = field(default=0.05, metadata=_meta(
+        "a LiDAR position correction this large in one scan ends the rest (m)", _positive))
+    zupt_max_displacement: float = field(default=0.1, metadata=_meta(
+        "a LiDAR position this far from the start ends the rest (m)", _positive))
+    zupt_max_time: float = field(default=10.0, metadata=_meta("the rest ends this long after the start at the latest (s)",
+                                                              _positive))
+    imu_motion_gyro: float = field(default=0.05, metadata=_meta(
+        "the IMU shows motion when a batch's mean angular rate differs from the mean since the start by this (rad/s)",
+        _positive))
+    imu_motion_acc: float = field(default=0.02, metadata=_meta(
+        "... or its mean specific force by this fraction of |mean specific force| (0.02: ~0.2 m/s^2)", _positive))
+
+
+@dataclass
+class AxisFeaturesConfig:
+    """Degeneracy-aware point selection (`core/axis_features.py`; no FAST-LIO / LOG-LIO2 equivalent): points whose
+    normal lies along a weak axis, against local planes of a feature map of such points."""
+    enable: bool = field(default=True, metadata=_meta("select points along the weak axes of the last update"))
+    normal_min: float = field(default=0.6, metadata=_meta(
+        "|n . a| of a point's Ring FALS normal with a weak axis a to be a candidate", _range(0.0, 1.0)))
+    max_candidates: int = field(default=400, metadata=_meta("candidates per scan (the best aligned)", _range(1, 1000000)))
+    radius: float = field(default=0.5, metadata=_meta("neighbourhood of a candidate in the feature map (m)", _positive))
+    neighbors: int = field(default=20, metadata=_meta("nearest feature-map points examined", _range(3, 1000)))
+    min_neighbors: int = field(default=6, metadata=_meta("neighbours with an agreeing normal needed for a local plane",
+                                                         _range(3, 1000)))
+    normal_agree: float = field(default=0.7, metadata=_meta(
+        "cosine between neighbour / query normals and the local plane normal", _range(0.0, 1.0)))
+    thickness: float = field(default=0.03, metadata=_meta("maximum RMS distance of the neighbours from their plane (m)",
+                                                          _positive))
+    max_points: int = field(default=20000, metadata=_meta("feature-map size (the oldest points leave first)",
+                                                          _range(1, 10000000)))
 
 
 @dataclass
@@ -261,6 +299,8 @@ GROUPS = {
     "cov_incremental": CovIncremental,
     "normal": Normal,
     "odometry": Odometry,
+    "startup": StartupConfig,
+    "axis_features": AxisFeaturesConfig,
     "publish": Publish,
 }
 
@@ -284,6 +324,8 @@ class Config:
     cov_incremental: CovIncremental = field(default_factory=CovIncremental)
     normal: Normal = field(default_factory=Normal)
     odometry: Odometry = field(default_factory=Odometry)
+    startup: StartupConfig = field(default_factory=StartupConfig)
+    axis_features: AxisFeaturesConfig = field(default_factory=AxisFeaturesConfig)
     publish: Publish = field(default_factory=Publish)
 
     # ---- derived values, resolved in one place ----

@@ -32,6 +32,7 @@ position block; by default it also leaves directions with almost no information 
 """
 import logging
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
 from numba import njit
@@ -46,12 +47,10 @@ GRAVITY = 9.81
 # than this fraction of the strongest information: the aligned rows' information is used, however small
 ALIGNED_FREE_RATIO = 1e-7
 # hysteresis of the weak-axis decision: a translation-type direction along an axis the previous update found weak
-# stays weak until its (lever-arm normalised) information exceeds this many times the ratio that made it weak.
-# Measured, simulated 60 s hdl32 tunnel seed 0 in pvlio mode: the along-axis ratio sat just above the threshold
-# 0.003 (0.0032-0.0038) for the first 2 s of driving, the axis was released, the plain update dragged it 0.3 m with
-# a shrinking P, and the end faces' rows were gated out from then on (ATE 25.5 m; loglio2's ratio there: 0.0018).
-# An axis whose information stays between 1x and 3x the ratio is held for as long as that lasts (by design: its P
-# grows under the freeze until the geometry constrains it); the pipeline keeps the hold through skipped updates.
+# stays weak until its (lever-arm normalised) information exceeds this many times the ratio that made it weak (an
+# information just above the threshold while driving into a tunnel must not hand the axis to the plain update).
+# An axis whose information stays between 1x and 3x the ratio is held for as long as that lasts (its P grows under
+# the freeze until the geometry constrains it); the pipeline keeps the hold through skipped updates.
 WEAK_HOLD_FACTOR = 3.0
 P_SL = slice(0, 3)
 THETA_SL = slice(3, 6)
@@ -157,15 +156,25 @@ def point_to_plane_jacobian(R, points_body, normals) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------------------
 # iterated update
 
+class Measurement(NamedTuple):
+    """What ``measure_fn(x)`` returns at one iterate x: the rows of eq. (22) with the weights of eq. (23).
+
+    H (m, 6) over [p, theta], z (m,) = -h(x), r_inv (m,) = 1 / sigma^2; aligned (m,) bool, optional: rows the
+    caller chose for facing a weak axis (see `iterated_update`); extra: anything the caller's association
+    produced and wants back (the update returns the last Measurement in info['measurement']; not read here).
+    """
+
+    H: np.ndarray
+    z: np.ndarray
+    r_inv: np.ndarray
+    aligned: Optional[np.ndarray] = None
+    extra: Any = None
+
+
 def _checked_measurement(out):
-    try:
-        if len(out) == 4:
-            H, z, r_inv, aligned = out
-        else:
-            H, z, r_inv = out
-            aligned = None
-    except (TypeError, ValueError):
-        raise TypeError("measure_fn must return (H (m,6), z (m,), r_inv (m,)[, aligned (m,) bool])") from None
+    if not isinstance(out, Measurement):
+        raise TypeError(f"measure_fn must return an ieskf.Measurement, got {type(out).__name__}")
+    H, z, r_inv, aligned = out.H, out.z, out.r_inv, out.aligned
     H = np.asarray(H, dtype=np.float64)
     if H.size == 0:
         H = np.empty((0, 6))
@@ -224,23 +233,18 @@ def _weak_subspace(A, ratio, hold_axes=None, hold_factor=WEAK_HOLD_FACTOR):
     return d, lam, V, weak
 
 
-def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0, keep=None, A_ref=None,
-                              hold_axes=None):
-    """Degeneracy-aware information: along weak directions only aligned rows keep their information.
+def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, keep=None, A_ref=None, hold_axes=None):
+    """Degeneracy-aware information: along weak directions only the kept rows keep their information.
 
     The 6x6 information mixes 1/m^2 and 1/rad^2; it is first scaled by the RMS lever arm (`_lever_scale`) so
-    the eigenvalues are comparable. Weak directions W: eigenvalues below `ratio` x the largest. align >= 1
-    (default) removes W altogether (plain "solution remapping"). align < 1: along W only the rows whose
-    scaled Jacobian points into W, |H~_j W| >= align |H~_j|, keep their information (e.g. an end face in a
-    tunnel); the others keep theirs in every direction but W. Measured on the 30 s hdl32 tunnel (seed 0),
-    align 0.3 is worse than 1 (ATE 8.8 m vs 4.1 m): the map holds almost no plane with a normal along the
-    axis, and the few rows with |n_x| > 0.3 are as biased as the grazing ones. Kept for experiments.
+    the eigenvalues are comparable. Weak directions W: eigenvalues below `ratio` x the largest. Without `keep`
+    W is removed altogether (plain "solution remapping").
 
-    keep (m,) bool, given: the rows that keep their information along W are exactly these (the caller knows
-    them, e.g. points selected for their normal along the weak axis and associated with a plane facing it);
-    `align` is then ignored. A_ref, given: W are the weak directions of A_ref instead of A (the information
-    without the kept rows, which would otherwise hide the weakness they are there to cure). hold_axes: see
-    `_weak_subspace`.
+    keep (m,) bool, given with H, z, r_inv: the rows that keep their information along W (the caller knows
+    them, e.g. points selected for their normal along the weak axis and associated with a plane facing it); the
+    others keep theirs in every direction but W. A_ref, given: W are the weak directions of A_ref instead of A
+    (the information without the kept rows, which would otherwise hide the weakness they are there to cure).
+    hold_axes: see `_weak_subspace`.
 
     -> (A', b', number of weak directions, number of rows that kept their information along W).
     """
@@ -250,17 +254,14 @@ def _suppress_weak_directions(A, b, ratio, H=None, z=None, r_inv=None, align=1.0
     if n_weak == 0:
         return A, b, 0, 0
     W = V[:, weak]
-    if (align >= 1.0 and keep is None) or H is None:
+    if keep is None or H is None:
         Vk = V[:, ~weak]
         At_k = (Vk * lam[~weak]) @ Vk.T
         bt_k = Vk @ (Vk.T @ (d * b))
         return At_k / d[:, None] / d[None, :], bt_k / d, n_weak, 0
     Ht = H * d[None, :]
     S = Ht @ W  # (m, k): each row's component in the weak subspace
-    if keep is not None:
-        graz = ~np.asarray(keep, dtype=bool)
-    else:
-        graz = np.sqrt(np.einsum("ij,ij->i", S, S)) < align * np.sqrt(np.einsum("ij,ij->i", Ht, Ht))
+    graz = ~np.asarray(keep, dtype=bool)
     Ht[graz] -= S[graz] @ W.T  # drop only the weak-subspace part of the grazing rows
     At_k = Ht.T @ (r_inv[:, None] * Ht)
     bt_k = Ht.T @ (r_inv * z)
@@ -290,7 +291,7 @@ def _frozen_basis(A, ratio, R, hold_axes=None):
     axis a freezes p, v along a and b_a along R^T a (the accelerometer bias that integrates into a); a
     rotation-type one with unit body axis c freezes theta and b_g along c. Removing W from A alone is not
     enough: the strong directions left in A still hold a small component along the weak axis (W is not
-    exactly block-aligned, e.g. 0.012 on p_y), and with the large prior variance along the axis the update
+    exactly block-aligned), and with the large prior variance along the axis the update
     resolves mm residuals of those strong combinations by moving p (and v through Cov(p, v)) by decimetres.
     """
     _, _, V, weak = _weak_subspace(A, ratio, hold_axes)
@@ -312,12 +313,13 @@ def _frozen_basis(A, ratio, R, hold_axes=None):
 
 def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, eps: float = 1e-3,
                     min_effective: int = 5, degenerate_ratio: float = 1e-2, suppress_ratio: float = 1e-2,
-                    suppress_align: float = 1.0, min_aligned: int = 3, hold_axes=None):
-    """IKFoM/FAST-LIO2 iterated update (MAP of eq. (23)); returns (state, P, info).
+                    min_aligned: int = 3, hold_axes=None):
+    """IKFoM/FAST-LIO2 iterated update (MAP of eq. (23)); returns (state, P, info). One function of ~100 lines of
+    code: the iterations, the degeneracy handling and the final covariance share the last linearisation.
 
-    Each iteration calls ``measure_fn(x) -> (H (m,6) over [p, theta], z (m,), r_inv (m,)[, aligned (m,)])`` at the current
-    iterate (re-association belongs inside it), then with dx = x [-] x_prop and J = diag(I, J_r(dx_theta), I..)
-    (the prior expressed in the tangent space of the iterate, P_J = J P J^T)::
+    P is the propagated (prior) covariance of `state`. Each iteration calls ``measure_fn(x) -> Measurement`` at
+    the current iterate (re-association belongs inside it), then with dx = x [-] x_prop and
+    J = diag(I, J_r(dx_theta), I..) (the prior expressed in the tangent space of the iterate, P_J = J P J^T)::
 
         K     = (H^T R^-1 H + P_J^-1)^-1 H^T R^-1
         delta = K z + (K H - I) J dx,        x <- x [+] delta
@@ -330,33 +332,28 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     info: iterations, converged, effective (m of the last used linearisation), skipped, n_invalid,
     hessian_eigs {'full': 6, 'pos': 3, 'rot': 3} (ascending eigenvalues of A and of its position / rotation
     blocks), degenerate (smallest position eigenvalue <= degenerate_ratio * largest), degenerate_rot (same
-    test on the rotation block), delta_norm (last |delta|).
+    test on the rotation block), delta_norm (last |delta|), measurement (the last Measurement measure_fn
+    returned, e.g. for the caller's association results).
 
-    suppress_ratio > 0 (default 1e-2; degeneracy-aware update, "solution remapping"): directions of the lever-arm-normalised
+    suppress_ratio > 0 (degeneracy-aware update, "solution remapping"): directions of the lever-arm-normalised
     6x6 information below suppress_ratio x its largest eigenvalue are removed from A and b before the gain,
     so the state follows the prediction there and P keeps its prior variance instead of trusting a weak,
-    easily biased constraint (a tunnel's axis). info['n_suppressed'] counts them (last iteration). Measured on
-    the simulated 30 s hdl32 tunnel (seed 1): ATE 31.3 m with 0, 3.4 m with 1e-2; street/indoor/campus
-    unchanged (nothing suppressed there). With suppress_align >= 1 the update is also a Schmidt ("consider")
-    update: the error-state components only reachable through the weak directions (`_frozen_basis`: p, v
-    along a weak world axis a and b_a along R^T a; theta, b_g along a weak rotation axis) get no gain,
-    K' = (I - N N^T) K, so they stay exactly at the prediction even through P's cross-covariances, and the
-    covariance is the Joseph form of that gain, P_J - X + N N^T X N N^T with X = K H P_J (info['n_frozen']).
-    Measured (hdl32, seed 0): 15 identical static tunnel scans drift 9 mm instead of 0.45 m; tunnel 30 s ATE
-    2.5 m instead of 5.8 m. suppress_ratio=0 gives the plain IKFoM update. suppress_align < 1
-    keeps, along the weak directions, the information of rows aligned with them (`_suppress_weak_directions`;
-    info['n_aligned']).
+    easily biased constraint (a tunnel's axis); info['n_suppressed'] counts them (last iteration). The update is
+    then a Schmidt ("consider") update: the error-state components only reachable through the weak directions
+    (`_frozen_basis`: p, v along a weak world axis a and b_a along R^T a; theta, b_g along a weak rotation axis)
+    get no gain, K' = (I - N N^T) K, so they stay exactly at the prediction even through P's cross-covariances,
+    and the covariance is the Joseph form of that gain, P_J - X + N N^T X N N^T with X = K H P_J
+    (info['n_frozen']). suppress_ratio=0 gives the plain IKFoM update.
 
-    Aligned rows (degeneracy-aware point selection): measure_fn may return a 4th element, aligned (m,) bool,
-    flagging rows the caller chose for facing a weak axis (points whose normal lies along it, associated with
-    a plane that does). With at least `min_aligned` of them, the weak directions W are those of the
-    information *without* them; the other rows lose their W component, the flagged rows keep everything, and
-    only what then still has (lever-arm normalised) less than ALIGNED_FREE_RATIO of the strongest information
-    is frozen. Fewer flagged rows: the update is the one without flags. info['weak_axes'] (k, 3): world axes of
-    the translation-type weak directions of the information without flagged rows (the caller's selection
-    axis for the next scan); info['n_aligned_rows']; 'degenerate' is also judged without flagged rows (the
-    geometry is degenerate; the flagged rows are the remedy). Measured on the simulated 60 s hdl32 tunnel
-    (with the pipeline's feature map and zero-velocity updates): ATE 34.6 -> 0.12 m (seed 0), 0.27 m (seed 1).
+    Aligned rows (degeneracy-aware point selection): Measurement.aligned (m,) bool flags rows the caller chose
+    for facing a weak axis (points whose normal lies along it, associated with a plane that does). With at
+    least `min_aligned` of them, the weak directions W are those of the information *without* them; the other
+    rows lose their W component, the flagged rows keep everything, and only what then still has (lever-arm
+    normalised) less than ALIGNED_FREE_RATIO of the strongest information is frozen. Fewer flagged rows: the
+    update is the one without flags. info['weak_axes'] (k, 3): world axes of the translation-type weak
+    directions of the information without flagged rows (the caller's selection axis for the next scan);
+    info['n_aligned_rows']; 'degenerate' is also judged without flagged rows (the geometry is degenerate; the
+    flagged rows are the remedy).
 
     hold_axes (k, 3), optional: the world axes the previous update reported weak (its info['weak_axes']). A
     translation-type direction along one of them stays weak until its information exceeds WEAK_HOLD_FACTOR x
@@ -382,7 +379,9 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
     last = None
     I6 = np.eye(6)
     for it in range(max_iter):
-        H, z, r_inv, n_bad, aligned = _checked_measurement(measure_fn(x))
+        out = measure_fn(x)
+        info["measurement"] = out
+        H, z, r_inv, n_bad, aligned = _checked_measurement(out)
         info["n_invalid"] += n_bad
         m = z.shape[0]
         if m < min_effective:
@@ -416,10 +415,9 @@ def iterated_update(state: State, P: np.ndarray, measure_fn, max_iter: int = 4, 
                 if info["n_suppressed"]:
                     N = _frozen_basis(A, ALIGNED_FREE_RATIO, x_prop.R)
             else:
-                if suppress_align >= 1.0:
-                    N = _frozen_basis(A, suppress_ratio, x_prop.R, hold_axes)
+                N = _frozen_basis(A, suppress_ratio, x_prop.R, hold_axes)
                 A, b, info["n_suppressed"], info["n_aligned"] = _suppress_weak_directions(
-                    A, b, suppress_ratio, H, z, r_inv, suppress_align, hold_axes=hold_axes)
+                    A, b, suppress_ratio, hold_axes=hold_axes)
             if N is not None and N.shape[1] == 0:
                 N = None
         Pc = P_J[:, :6]

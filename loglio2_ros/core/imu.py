@@ -1,11 +1,12 @@
 """IMU processing of paper §VI-A / Fig. 3 (from FAST-LIO2 [11]): static initialisation, forward propagation
 of the state of eq. (21) and its covariance, and backward undistortion of a scan to its end time.
+Over 600 lines: the propagation and undistortion share one motion model, and their numba kernels are written
+out element by element (compile time), so the three stages stay in one module.
 
 Conventions (see `ieskf` for the error-state order p, theta, v, b_g, b_a, g and the right perturbation):
 
-- World = `camera_init`. By default it is gravity-aligned: g = (0, 0, -9.81) and the initial R rotates the
-  measured specific force onto +z (roll and pitch from gravity, yaw 0 -- the smallest such rotation).
-  With ``align_gravity=False`` it is the FAST-LIO world instead: R0 = I, g = -mean(acc)/|mean(acc)| * 9.81.
+- World = `camera_init`, gravity-aligned: g = (0, 0, -9.81) and the initial R rotates the measured specific
+  force onto +z (roll and pitch from gravity, yaw 0 -- the smallest such rotation).
 - Discrete step over dt with inputs (omega_m, a_m) (midpoint: the IMU measurement interpolated at the
   middle of the step, i.e. the head/tail average for a full IMU interval; the step after the newest
   sample extrapolates the last interval's slope)::
@@ -50,25 +51,20 @@ def process_noise(gyr_cov: float, acc_cov: float, b_gyr_cov: float, b_acc_cov: f
     return np.diag(np.repeat([gyr_cov, acc_cov, b_gyr_cov, b_acc_cov], 3).astype(np.float64))
 
 
-def initial_covariance(static: bool = True, reference: bool = False) -> np.ndarray:
-    """Initial P (18, 18).
+def initial_covariance(static: bool = True) -> np.ndarray:
+    """Initial P (18, 18), diagonal.
 
-    reference=True: the reference code's P (identity, except b_g 1e-4, b_a 1e-3, g 1e-5).
-    Otherwise a better-scaled prior: the world frame is *defined* by the initial pose, so p and theta get
-    1e-4 (1 cm, 0.6 deg std: gauge plus gravity-alignment error); v keeps the reference 1 (m/s)^2 even for a
-    static-looking batch, because driving at constant velocity looks exactly like rest to an IMU;
-    b_g 1e-4, b_a 1e-3, g 1e-5 as in the reference. A non-static start raises theta to 1e-2 and b_g to 1e-3
-    (the biases and tilt from a moving batch are poor).
+    The world frame is *defined* by the initial pose, so p and theta get 1e-4 (1 cm, 0.6 deg std: gauge plus
+    gravity-alignment error); v keeps FAST-LIO's 1 (m/s)^2 even for a static-looking batch, because driving at
+    constant velocity looks exactly like rest to an IMU; b_g 1e-4, b_a 1e-3, g 1e-5 as in FAST-LIO. A non-static
+    start raises theta to 1e-2 and b_g to 1e-3 (the biases and tilt from a moving batch are poor).
     """
     d = np.ones(DIM)
-    d[9:12] = 1e-4
+    d[0:3] = 1e-4
+    d[3:6] = 1e-4 if static else 1e-2
+    d[9:12] = 1e-4 if static else 1e-3
     d[12:15] = 1e-3
     d[15:18] = 1e-5
-    if not reference:
-        d[0:3] = 1e-4
-        d[3:6] = 1e-4 if static else 1e-2
-        if not static:
-            d[9:12] = 1e-3
     return np.diag(d)
 
 
@@ -111,15 +107,14 @@ def _rotation_between(a, b):
     return so3.exp(axis / s * math.atan2(s, c))
 
 
-def static_initialize(imu: ImuSamples, gravity: float = GRAVITY, align_gravity: bool = True,
-                      gyro_std_max: float = 0.05, acc_std_max: float = 0.5, gyro_mean_max: float = 0.2,
-                      reference_cov: bool = False) -> InitResult:
+def static_initialize(imu: ImuSamples, gravity: float = GRAVITY, gyro_std_max: float = 0.05,
+                      acc_std_max: float = 0.5, gyro_mean_max: float = 0.2) -> InitResult:
     """Static initialisation from a batch of IMU samples (FAST-LIO2 `IMU_init`, plus a motion check).
 
     - acc_scale = gravity / |mean acc| (handles IMUs reporting in g and small scale errors). If the batch
       is not static the mean is polluted by motion, so the scale snaps to the nominal unit (1 for m/s^2,
       gravity for g) when |mean acc| is recognisably one of them.
-    - gravity: see the module docstring (`align_gravity`).
+    - gravity: g = (0, 0, -gravity); R0 the smallest rotation of the mean specific force onto +z.
     - b_g = mean(gyro) unless |mean(gyro)| > gyro_mean_max (then it is rotation, not bias: b_g = 0).
     - motion check: per-axis std of gyro > gyro_std_max (rad/s) or of the scaled acc > acc_std_max (m/s^2),
       or |mean gyro| > gyro_mean_max -> warning "IMU not at rest during initialisation"; initialises anyway.
@@ -161,14 +156,9 @@ def static_initialize(imu: ImuSamples, gravity: float = GRAVITY, align_gravity: 
         log.warning("IMU initialisation: |mean acc| = %.3f is neither ~1 g nor ~%.2f m/s^2; scale %.4f used",
                     norm, gravity, acc_scale)
     bg = mean_gyro.copy() if gyro_mean <= gyro_mean_max else np.zeros(3)
-    if align_gravity:
-        R0 = _rotation_between(mean_acc_dir, np.array([0.0, 0.0, 1.0]))
-        g = np.array([0.0, 0.0, -gravity])
-    else:
-        R0 = np.eye(3)
-        g = -mean_acc_dir * gravity
-    state = State(R=R0, bg=bg, g=g)
-    P = initial_covariance(static=static, reference=reference_cov)
+    R0 = _rotation_between(mean_acc_dir, np.array([0.0, 0.0, 1.0]))
+    state = State(R=R0, bg=bg, g=np.array([0.0, 0.0, -gravity]))
+    P = initial_covariance(static=static)
     last = (float(t[-1]), gyro[-1].copy(), acc[-1].copy())
     log.info("IMU initialised from %d samples: |acc| %.4f (%s), scale %.5f, b_g %s, static %s",
              n, norm, "g" if acc_in_g else "m/s^2", acc_scale, np.array2string(bg, precision=4), static)
@@ -185,14 +175,13 @@ class ImuInitializer:
     >>> state, P, acc_scale = init.initialise()   # details in init.result; init.last_sample to carry
     """
 
-    def __init__(self, min_samples: int = 20, gravity: float = GRAVITY, align_gravity: bool = True,
-                 gyro_std_max: float = 0.05, acc_std_max: float = 0.5, gyro_mean_max: float = 0.2,
-                 reference_cov: bool = False):
+    def __init__(self, min_samples: int = 20, gravity: float = GRAVITY, gyro_std_max: float = 0.05,
+                 acc_std_max: float = 0.5, gyro_mean_max: float = 0.2):
         if min_samples < 1:
             raise ValueError("min_samples must be >= 1")
         self.min_samples = int(min_samples)
-        self._kw = dict(gravity=gravity, align_gravity=align_gravity, gyro_std_max=gyro_std_max,
-                        acc_std_max=acc_std_max, gyro_mean_max=gyro_mean_max, reference_cov=reference_cov)
+        self._kw = dict(gravity=gravity, gyro_std_max=gyro_std_max, acc_std_max=acc_std_max,
+                        gyro_mean_max=gyro_mean_max)
         self.reset()
 
     def reset(self) -> None:
@@ -242,8 +231,7 @@ class ImuInitializer:
 # propagation kernels
 
 # The kernels below are written with explicit element loops instead of `@` (a BLAS call per product and
-# layout), array expressions and slice assignments: the same formulas, a fraction of the JIT compile time
-# (isolated cold compile of _propagate_nb 9.6 -> 2.8 s with so3 compiled) and no slower at these sizes.
+# layout), array expressions and slice assignments: the same formulas at a fraction of the JIT compile time.
 
 @njit(cache=True, nogil=True)
 def _mm3(A, B):

@@ -1,8 +1,8 @@
 """Point uncertainty model of LOG-LIO2 (paper §IV, eqs. (3)-(5); Appendix I-A, eqs. (24)-(26)).
 
 Range/bearing covariance by the projection operator, incidence along the ray, isotropic roughness,
-and the world-frame propagation with pose and extrinsic uncertainty used for map insertion
-(../shared/reference/anchors.md §2.1).
+and the world-frame propagation with pose and extrinsic uncertainty used for association and map insertion
+(the PV-LIO / VoxelMap form).
 
 Units and the YAML `cov_scale.*` keys (variances, as in the reference implementation)
 ---------------------------------------------------------------------------------
@@ -34,8 +34,8 @@ from .so3 import skew
 log = logging.getLogger(__name__)
 
 COS_INCIDENT_MIN = np.cos(np.deg2rad(75.0))  # the reference's incident_cos_min (alpha clamped at 75 deg)
-# The per-point kernels run serially: parallel=True measured 0.23 vs 0.27 ms (point_covariance) and 0.41 vs
-# 0.40 ms (world_covariance) for a 5.7k-point scan on 2 cores, while costing about 3 s more of cold JIT compile.
+# The per-point kernels run serially: parallel=True gains nothing at a scan's size and costs seconds of cold
+# JIT compile.
 
 
 @njit(cache=True, nogil=True)
@@ -238,7 +238,7 @@ def _sym_sandwich(A, S, o):
 
 
 @njit(cache=True, nogil=True)
-def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext, bug_R_LI, bug_t_LI, bug_R, bug_p, bug):
+def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext):
     # Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
     # computed as R_wl (Sigma_L + [p_L]x P_RLI [p_L]x^T) R_wl^T + R P_tLI R^T + [R p_b]x (R P_R R^T) [R p_b]x^T + P_p
@@ -249,17 +249,11 @@ def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext, bug_R_
     K = np.empty((3, 3))
     S = np.empty((3, 3))
     pl = np.empty(3)
-    pb = np.empty(3)
     o = np.empty(6)
     m00, m01, m02, m11, m12, m22 = M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2]
     for i in range(n):
         for a in range(3):
             pl[a] = points_l[i, a]
-        if bug:  # reference: prepareMapping passes the world point R (R_LI p_L + t_LI) + p as p_L
-            for a in range(3):
-                pb[a] = bug_R_LI[a, 0] * pl[0] + bug_R_LI[a, 1] * pl[1] + bug_R_LI[a, 2] * pl[2] + bug_t_LI[a]
-            for a in range(3):
-                pl[a] = bug_R[a, 0] * pb[0] + bug_R[a, 1] * pb[1] + bug_R[a, 2] * pb[2] + bug_p[a]
         # w = R p_b = R_wl p_L + R t_LI
         w0 = R_wl[0, 0] * pl[0] + R_wl[0, 1] * pl[1] + R_wl[0, 2] * pl[2] + Rt[0]
         w1 = R_wl[1, 0] * pl[0] + R_wl[1, 1] * pl[1] + R_wl[1, 2] * pl[2] + Rt[1]
@@ -304,9 +298,8 @@ def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext, bug_R_
     return out
 
 
-def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=None, P_pos_LI=None,
-                     reference_world_point_bug=False):
-    """World-frame covariance of LiDAR-frame points (anchors §2.1, PV-LIO form), (N, 3, 3).
+def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=None, P_pos_LI=None):
+    """World-frame covariance of LiDAR-frame points (PV-LIO form, pose uncertainty in eq. (23)), (N, 3, 3).
 
     points_l (N, 3) LiDAR frame; covs_l (N, 3, 3) LiDAR-frame covariances (e.g. `point_covariance`);
     pose: body->world R (3, 3), p (3,); extrinsic LiDAR->body R_LI, t_LI;
@@ -314,8 +307,6 @@ def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=
     R_true = R Exp(dtheta)) and the position; P_rot_LI, P_pos_LI: extrinsic blocks (default zero).
         Sigma_b = R_LI Sigma_L R_LI^T + R_LI [p_L]x P_RLI [p_L]x^T R_LI^T + P_tLI
         Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p,   p_b = R_LI p_L + t_LI.
-    reference_world_point_bug=True reproduces LOG-LIO2's prepareMapping, which passes the world point
-    in place of p_L (the lever arms then grow with the distance from the map origin).
     """
     pts = np.ascontiguousarray(np.asarray(points_l, dtype=np.float64))
     covs = np.ascontiguousarray(np.asarray(covs_l, dtype=np.float64))
@@ -328,4 +319,4 @@ def world_covariance(points_l, covs_l, R, p, R_LI, t_LI, P_rot, P_pos, P_rot_LI=
     P_pos_LI = z if P_pos_LI is None else f(P_pos_LI, (3, 3))
     base = R @ P_pos_LI @ R.T + f(P_pos, (3, 3))
     return _world_cov_nb(pts, covs, np.ascontiguousarray(R @ R_LI), R @ t_LI, R @ f(P_rot, (3, 3)) @ R.T, base,
-                         P_rot_LI, bool(np.any(P_rot_LI != 0.0)), R_LI, t_LI, R, p, bool(reference_world_point_bug))
+                         P_rot_LI, bool(np.any(P_rot_LI != 0.0)))

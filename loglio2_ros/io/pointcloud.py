@@ -215,7 +215,8 @@ def _guess_type(names: tuple) -> str:
 def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
     """Per-point offsets (s) and the shift of the scan start relative to the header stamp.
 
-    Returns (offsets f64, start_shift_s, unit, meta). Offsets are >= 0 when any is finite.
+    Returns (offsets f64, start_shift_s, unit, read): read holds `Scan` fields (time_field_unit,
+    time_unit_detected, time_reference, time_invalid). Offsets are >= 0 when any is finite.
     """
     vals = raw.astype(np.float64)
     finite = np.isfinite(vals)
@@ -299,18 +300,17 @@ def pointcloud2_to_scan(
     header_s = _stamp_seconds(msg.header)
     stamp = header_s + float(time_offset)
     f = _pick(names, _TIME_FIELDS[lidar_type]) or _pick(names, _AUTO_TIME_FIELDS)
-    meta: dict = {"lidar_type": lidar_type, "fields": names}
+    read: dict = {"lidar_type": lidar_type, "fields": tuple(names)}  # how the cloud was read: `Scan` fields
     if f is None or n == 0:
         times, unit = (None, "none") if f is None else (np.zeros(0), "s")
     else:
         times, shift, unit, m = _time_offsets(scalar(f), header_s, None if time_unit == "auto" else time_unit)
-        meta.update(m)
-        meta["time_field"] = f
+        read.update(m)
+        read["time_field"] = f
         stamp += shift
-        if shift:
-            meta["start_shift_s"] = shift
+        read["start_shift"] = shift
     if "tag" in names:
-        meta["tag"] = scalar("tag").copy()
+        read["tag"] = scalar("tag").copy()
     log.debug("PointCloud2 %d pts, layout %s, time field %s unit %s", n, lidar_type, f, unit)
     return Scan(
         stamp=stamp,
@@ -320,7 +320,7 @@ def pointcloud2_to_scan(
         time=times,
         time_unit=unit,
         frame_id=str(msg.header.frame_id),
-        meta=meta,
+        **read,
     )
 
 

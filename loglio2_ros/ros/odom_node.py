@@ -457,6 +457,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if argv is not None and (not args or args[0].startswith("-")):
         args.insert(0, "odom_node")  # rcl expects the program name first
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(name)s: %(message)s")
+    from loglio2_ros import prepare_process
+
+    prepare_process()
     # Our own signal handling: rclpy's handler shuts the context down at once, under the feet of a worker that
     # may be publishing (a crash at exit). Here SIGINT/SIGTERM only end the spin; the finally block then stops
     # the worker, destroys the node and shuts the context down, in that order.

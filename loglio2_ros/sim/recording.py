@@ -160,8 +160,7 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         for key in totals:
             totals[key] += sw["counters"][key]
         scans.append(Scan(stamp=stamp, points=sw["points"], intensity=sw["intensity"], ring=sw["ring"],
-                          time=col_off[sw["col"]], time_unit="s", frame_id=LIDAR_FRAME,
-                          meta={"counters": sw["counters"]}))
+                          time=col_off[sw["col"]], time_unit="s", frame_id=LIDAR_FRAME))
     wall = time.perf_counter() - t_wall
     meta = {
         "scene": scene, "seed": int(seed), "duration": duration, "lidar": model.name, "n_cols": model.n_cols,
