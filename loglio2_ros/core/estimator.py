@@ -180,7 +180,9 @@ class Estimator:
 
         # --- iterated update with re-association every iteration (eqs. 22, 23)
         t3 = time.perf_counter()
-        measure = self._measurement(pts_ds, nrm_ds, cov_rb, cand, P_gate=self.P)
+        # the gates see the propagated prior P: the pose uncertainty of this scan's points (eq. (23)), not the
+        # previous scan's posterior
+        measure = self._measurement(pts_ds, nrm_ds, cov_rb, cand, P_gate=P)
         p_prior = state.p.copy()
         state, P, info = ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
@@ -254,8 +256,8 @@ class Estimator:
                      cand: Optional[Candidates], P_gate: np.ndarray):
         """h(x) of the iEKF: associate, residuals z = -n^T(p_w - q) (eq. 22), weights 1/sigma^2 (eq. 23).
 
-        P_gate: the covariance whose pose blocks enter the association gate (the world point covariance with pose
-        uncertainty) and the axis-feature gate. cand: candidates of the axis-feature strategy, whose rows are
+        P_gate: the propagated (prior) covariance of this scan, whose pose blocks enter the association gate (the
+        world point covariance with pose uncertainty, eq. (23)) and the axis-feature gate. cand: candidates of the axis-feature strategy, whose rows are
         appended and flagged as aligned. The Measurement's `extra` is the (N, 3) LiDAR-frame plane normal of each
         point's association (NaN where none), for the map update's point covariance."""
         vm = self.voxel_map
