@@ -64,6 +64,10 @@
       zupt_motion: 0.05
       zupt_max_displacement: 0.1
       zupt_max_time: 10.0
+      rest_max_speed: 0.05
+      rest_window: 0.5
+      moving_start_speed: 0.5
+      moving_gravity_sigma: 0.5
       imu_motion_gyro: 0.05
       imu_motion_acc: 0.02
     axis_features:

@@ -263,7 +263,7 @@ def test_imu_outage_with_a_lidar_gap_is_still_an_outage(rec, events, baseline):
     being dropped as a glitch (what happened when only the last accepted scan counted). With neither IMU nor LiDAR
     for 1 s while driving the pose then drifts (measured ATE 1.13 m, against 0.017 m for the outage alone): the
     bound only asks that it stays finite and bounded, the counters are the point."""
-    from loglio2_ros.core.odometry import FUTURE_RUN_OUTAGE
+    from loglio2_ros.core.sensor_sync import FUTURE_RUN_OUTAGE
     t0, t1 = OUTAGE
     ev = [e for e in events if not (e[0] == "imu" and t0 < e[1] < t1)
           and not (e[0] == "scan" and 2.0 < e[1].stamp < 2.8)]
@@ -420,18 +420,18 @@ def moving_start(rec, events):
     return run_events(rec, _from(events, 2.5))
 
 
-def test_start_while_moving_initialises_with_warning(rec, events, caplog):
-    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+def test_start_while_moving_restarts_with_the_lidar_velocity(rec, events, caplog):
+    """A start while driving (invisible to the IMU at constant velocity) is seen at the first LiDAR update: the filter
+    restarts with the LiDAR's velocity (logged) and tracks the 11 m path from its first scan (bound ~2x measured)."""
+    with caplog.at_level(logging.INFO, logger="loglio2_ros"):
         pipe, results = run_events(rec, _from(events, 2.5))
     assert_finite(results)
     assert len(results) >= 20 - pipe.counters["scans_skipped_init"] - 2
     m = ate_of(results, rec.gt)
     print("start while moving: ATE", m["ate_rmse_m"], "path", m.get("path_length_m"))
-    assert warnings_matching(caplog, "moving")
-    # tracks (< 14 % of the 11 m path; registering in place gave 3.3 m), instead of registering in place. Measured
-    # 1.24 m with odometry.degeneracy_suppress 0.003 (0.69 m with 0, 0.91 m with 0.01): a constant-velocity start is
-    # invisible to the IMU, so the first scans are registered with a velocity prior of 0 +- 1 m/s.
-    assert m["ate_rmse_m"] < 1.5
+    assert any("moving start" in r.getMessage() for r in caplog.records)
+    assert pipe.counters["zero_velocity_updates"] == 0 and pipe.counters["resets"] == 0
+    assert m["ate_rmse_m"] < 0.05
 
 
 def test_start_while_moving_no_nan(moving_start):
@@ -895,7 +895,7 @@ def test_divergence_guard_resets_with_a_log_line(rec, diverged):
 def test_non_finite_covariance_resets_with_its_reason(rec, events, monkeypatch, caplog):
     """A covariance gone non-finite in the update (the state itself plausible) is a divergence too: reset, and the
     log line says why."""
-    import loglio2_ros.core.odometry as odo
+    import loglio2_ros.core.estimator as odo
 
     real = odo.ieskf.iterated_update
     calls = {"n": 0}

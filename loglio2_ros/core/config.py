@@ -237,8 +237,8 @@ class Odometry:
 
 @dataclass
 class StartupConfig:
-    """Start-up at rest (`core/startup.py`; no FAST-LIO / LOG-LIO2 equivalent): zero-velocity updates until the
-    sensor moves, and what ends the rest."""
+    """Start-up (`core/startup.py`; no FAST-LIO / LOG-LIO2 equivalent): zero-velocity updates while IMU and LiDAR
+    agree the sensor is at rest, what ends the rest, and a moving start."""
     zero_velocity_updates: bool = field(default=True, metadata=_meta(
         "a v = 0 pseudo-measurement per scan while the sensor is at rest after the start"))
     zupt_sigma: float = field(default=0.01, metadata=_meta("standard deviation of the v = 0 pseudo-measurement (m/s)",
@@ -249,6 +249,18 @@ class StartupConfig:
         "a LiDAR position this far from the start ends the rest (m)", _positive))
     zupt_max_time: float = field(default=10.0, metadata=_meta("the rest ends this long after the start at the latest (s)",
                                                               _positive))
+    rest_max_speed: float = field(default=0.05, metadata=_meta(
+        "rest needs the LiDAR's agreement: a LiDAR-updated displacement from the start faster than this (m/s) ends it",
+        _positive))
+    rest_window: float = field(default=0.5, metadata=_meta(
+        "that speed is the displacement over the time since the start, at least this long (s): a scan's "
+        "registration noise is no motion", _positive))
+    moving_start_speed: float = field(default=0.5, metadata=_meta(
+        "at the first LiDAR update, a speed above this (m/s) is a moving start: the velocity is the LiDAR's, the "
+        "first map is rebuilt from that scan undistorted with it", _positive))
+    moving_gravity_sigma: float = field(default=0.5, metadata=_meta(
+        "at a moving start, the standard deviation given to the gravity vector estimated from the IMU and the "
+        "LiDAR velocity (m/s^2)", _positive))
     imu_motion_gyro: float = field(default=0.05, metadata=_meta(
         "the IMU shows motion when a batch's mean angular rate differs from the mean since the start by this (rad/s)",
         _positive))

@@ -4,8 +4,9 @@ pre-processing (§VI-A) -> initialisation / IMU propagation and undistortion -> 
 
 Each stage hands the next what it needs: the propagation its state and covariance, the measurement its points
 with their covariances (eq. (5)) and the propagated covariance, the association its plane normals to the map
-update. Optional strategies beyond the paper plug in with their own config group: the start-up rest
-(`startup.StartupRest`) and degeneracy-aware point selection (`axis_features.AxisFeatures`).
+update. Optional strategies beyond the paper plug in with their own config group: the start-up
+(`startup.StartupRest`: rest while IMU and LiDAR agree, a moving start restarted from the first LiDAR velocity) and
+degeneracy-aware point selection (`axis_features.AxisFeatures`).
 """
 from __future__ import annotations
 
@@ -91,12 +92,13 @@ class Estimator:
         nm = cfg.noise_model
         self.Q = process_noise(nm.gyr_cov, nm.acc_cov, nm.b_gyr_cov, nm.b_acc_cov)
         m, ci = cfg.mapping, cfg.cov_incremental
-        self.voxel_map = VoxelMap(
+        self._map_args = dict(
             voxel_size=m.voxel_size, max_layer=m.max_layer, layer_point_size=list(m.layer_point_size),
             plannar_threshold=m.plannar_threshold, max_points_size=m.max_points_size, n_min=ci.normal_cov_incre_min,
             n_ctn=ci.normal_cov_update_interval, lambda_threshold=ci.lambda_cov_threshold,
             normal_threshold=ci.normal_cov_threshold, det_range=m.det_range,
             mode="lufa" if self.mode == "loglio2" else "rigorous", check_normal=cfg.normal.check_normal)
+        self.voxel_map = VoxelMap(**self._map_args)
         self.initializer = ImuInitializer(min_samples=cfg.odometry.init_imu_samples)
         self.startup = StartupRest(cfg.startup)
         self.axis_features = (AxisFeatures(cfg.axis_features, self.R_LI, self.t_LI, self._rb_covariance)
@@ -107,7 +109,7 @@ class Estimator:
         self.last_sample = None  # last IMU sample used (carried into the next propagation)
         self.acc_scale = 1.0
         self.weak_axes = np.zeros((0, 3))  # world axes the last update found without information
-        self._scans_since_init = 0
+        self._first = None  # (PreparedScan, ImuSamples) of the initialisation scan, until the first update
 
     # ------------------------------------------------------------------ pre-processing
     def prepare(self, scan: Scan) -> Optional[PreparedScan]:
@@ -183,12 +185,18 @@ class Estimator:
         # the gates see the propagated prior P: the pose uncertainty of this scan's points (eq. (23)), not the
         # previous scan's posterior
         measure = self._measurement(pts_ds, nrm_ds, cov_rb, cand, P_gate=P)
-        p_prior = state.p.copy()
+        p_prior, p_last = state.p.copy(), self.state.p.copy()
         state, P, info = ieskf.iterated_update(
             state, P, measure, max_iter=cfg.mapping.max_iteration + 1, eps=1e-3, min_effective=5,
             degenerate_ratio=cfg.odometry.degeneracy_threshold, suppress_ratio=cfg.odometry.degeneracy_suppress,
             hold_axes=self.weak_axes)
         timings["ieskf"] = (time.perf_counter() - t3) * 1e3
+        # the LiDAR-updated displacement since the last scan: rest needs its agreement, a moving start shows in it
+        lidar_speed = float(np.linalg.norm(state.p - p_last)) / max(prep.end - self.t_last, 1e-3)
+        if self._first is not None:  # the first update after initialisation
+            first, self._first = self._first, None
+            if not info["skipped"] and self.startup.moving_start(lidar_speed, self.initializer.result.static):
+                return self._restart_moving(first, prep, imu, state.v, gap_expected)
         n_eff = int(info["effective"])
         status = "ok"
         if info["skipped"]:
@@ -209,11 +217,6 @@ class Estimator:
             self.counters["divergence_resets"] += 1
             return Divergence(f"state diverged at {prep.end:.3f} ({why})")
         self.state, self.P, self.t_last = state, P, prep.end
-        self._scans_since_init += 1
-        if self._scans_since_init <= 5 and np.linalg.norm(state.v) > 0.5:
-            self._warn_once("moving_start", "the sensor was moving at initialisation (|v| = %.2f m/s after %d scans): "
-                                            "initialised anyway; the first map is not motion compensated",
-                            np.linalg.norm(state.v), self._scans_since_init)
 
         # --- map update with the updated state (§VI-C), the plane normals of the last association
         t4 = time.perf_counter()
@@ -246,10 +249,42 @@ class Estimator:
         self.last_sample = self.initializer.last_sample
         self.t_last = prep.end
         ps = prep.ps
+        self._first = (prep, imu)  # until the first update: a moving start rebuilds the first map
         self._update_map(ps.points, self._lidar_covariance(ps.points, ps.normals, None), ps.normals)
         timings["total"] = (time.perf_counter() - prep.clock) * 1e3
         return self._result(prep.end, ps.points, ps.points, timings, status="init", n_eff=0, degenerate=False,
                             intensity_ds=ps.intensity, intensity_dense=ps.intensity)
+
+    def _restart_moving(self, first: tuple, prep: PreparedScan, imu: ImuSamples, v: np.ndarray,
+                        gap_expected: bool):
+        """A moving start (the first LiDAR update moved the sensor at velocity v, world frame): the filter restarts
+        at the initialisation scan with that velocity, the attitude corrected for the acceleration of the motion
+        (`StartupRest.moving_gravity`), the first map from that scan undistorted with the motion, and this scan is
+        stepped again. The velocity change over one scan is left to the update (P_v = the update's)."""
+        first_prep, first_imu = first
+        log.info("moving start: |v| = %.2f m/s from the first LiDAR update; the filter restarts with it",
+                 np.linalg.norm(v))
+        res = self.initializer.result
+        x0, P0 = res.state.copy(), res.P.copy()
+        x0.v = np.asarray(v, dtype=float).copy()
+        sweep = first_imu.t >= first_prep.start
+        x0, P0 = self.startup.moving_gravity(
+            x0, P0, ImuSamples(first_imu.t[sweep], first_imu.gyro[sweep], first_imu.acc[sweep]), self.acc_scale)
+        ps1 = first_prep.ps
+        pts1 = ps1.points
+        if self.cfg.odometry.undistort and ps1.has_time:
+            # relative motion over the first sweep with that velocity (undistortion is relative to the sweep's end)
+            _, _, traj1 = propagate(x0, P0, first_imu, first_prep.start, first_prep.end, self.Q, self.acc_scale,
+                                    last_sample=None, max_gap=self.cfg.odometry.imu_max_gap)
+            pts1 = undistort(ps1.points, ps1.times, first_prep.start, traj1, self.R_LI, self.t_LI)
+        self.state, self.P, self.t_last = x0, P0, first_prep.end
+        self.last_sample = res.last_sample
+        self.voxel_map = VoxelMap(**self._map_args)
+        if self.axis_features is not None:
+            self.axis_features = AxisFeatures(self.cfg.axis_features, self.R_LI, self.t_LI, self._rb_covariance)
+        self.weak_axes = np.zeros((0, 3))
+        self._update_map(pts1, self._lidar_covariance(pts1, ps1.normals, None), ps1.normals)
+        return self.step(prep, imu, gap_expected=gap_expected)
 
     # ------------------------------------------------------------------ measurement (eqs. 22, 23)
     def _measurement(self, pts_l: np.ndarray, normals_l: np.ndarray, cov_rb: np.ndarray,

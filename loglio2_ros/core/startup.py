@@ -1,6 +1,6 @@
-"""Start-up at rest, an optional strategy of the estimator step beyond the paper (FAST-LIO2 and LOG-LIO2 only
-average the first IMU samples): the static initialisation window and zero-velocity updates while the sensor has
-not moved yet.
+"""Start-up, an optional strategy of the estimator step beyond the paper (FAST-LIO2 and LOG-LIO2 only average the
+first IMU samples): the static initialisation window, zero-velocity updates while IMU and LiDAR agree that the
+sensor has not moved yet, and the test for a moving start (`moving_start`).
 
 The initialiser (`imu.ImuInitializer`) assumes rest; a v = 0 pseudo-measurement per scan (`ieskf.
 zero_velocity_update`) turns the integration error of its short gravity estimate into a correction of g and b_a,
@@ -15,6 +15,7 @@ import numpy as np
 
 from loglio2_ros.core import ieskf
 from loglio2_ros.core.config import StartupConfig
+from loglio2_ros.core.imu import _rotation_between
 from loglio2_ros.core.measurements import ImuSamples
 
 log = logging.getLogger("loglio2_ros.odometry")
@@ -56,6 +57,38 @@ class StartupRest:
         self._n += len(imu)
         return moving
 
+    def moving_start(self, lidar_speed: float, imu_static: bool) -> bool:
+        """At the first LiDAR update after initialisation: is the sensor moving (LiDAR-updated speed above
+        moving_start_speed (m/s), or an IMU window that was not static)? Then there is no rest."""
+        moving = lidar_speed > self.cfg.moving_start_speed or not imu_static
+        if moving:
+            self.at_rest = False
+        return moving
+
+    def moving_gravity(self, state: ieskf.State, P: np.ndarray, imu: ImuSamples,
+                       acc_scale: float) -> Tuple[ieskf.State, np.ndarray]:
+        """The attitude at a moving start, from gravity seen by the IMU corrected by the LiDAR velocity.
+
+        The accelerometer reads f = a - g_b (body frame); moving with body velocity v_b = R^T v at body rate w,
+        a = w x v_b (the along-track acceleration is left to the filter), so g_b = w x v_b - mean f. The world
+        stays gravity-aligned: R (and v) are turned by the smallest rotation taking R (-g_b) onto +z; the gravity
+        covariance opens to moving_gravity_sigma^2 (m/s^2)^2 (world, no cross terms) for the along-track rest."""
+        if len(imu) == 0:
+            return state, P
+        w = imu.gyro.mean(axis=0) - state.bg
+        f = imu.acc.mean(axis=0) * acc_scale - state.ba
+        g_b = np.cross(w, state.R.T @ state.v) - f
+        if not np.isfinite(g_b).all() or np.linalg.norm(g_b) < 1e-6:
+            return state, P
+        Rc = _rotation_between(state.R @ -g_b, np.array([0.0, 0.0, 1.0]))
+        state = state.copy()
+        state.R, state.v = Rc @ state.R, Rc @ state.v
+        P = P.copy()
+        P[15:18, :] = 0.0
+        P[:, 15:18] = 0.0
+        P[15:18, 15:18] = np.eye(3) * self.cfg.moving_gravity_sigma ** 2
+        return state, P
+
     def begin(self, p0: np.ndarray, t0: float, moving: bool) -> None:
         """The filter starts at position p0, time t0; moving: the IMU showed motion in the window (no rest)."""
         self.at_rest = not moving
@@ -66,7 +99,8 @@ class StartupRest:
         """After the LiDAR update of the scan ending at t (p_prior: the propagated position): a zero-velocity
         update with sigma zupt_sigma (m/s) while at rest. -> (state, P, applied).
 
-        The rest ends for good when the IMU shows motion (`observe`), when the LiDAR corrects the position by more
+        Rest needs the LiDAR's agreement: it ends for good when the LiDAR-updated displacement from the start over
+        the time since, at least rest_window (s), is faster than rest_max_speed (m/s), when the IMU shows motion (`observe`), when the LiDAR corrects the position by more
         than zupt_motion (m) in one scan, has moved it zupt_max_displacement (m) from the start, or zupt_max_time
         (s) after the start (a smooth or constant-velocity start looks static to an IMU, not to the LiDAR; a
         constant-velocity start along a degenerate axis fools both)."""
@@ -76,7 +110,10 @@ class StartupRest:
         p0, t0 = self._origin
         jump = float(np.linalg.norm(state.p - p_prior))
         why = None
-        if len(imu) and self.observe(imu):
+        lidar_speed = float(np.linalg.norm(state.p - p0)) / max(t - t0, cfg.rest_window)
+        if lidar_speed > cfg.rest_max_speed:
+            why = "the LiDAR shows motion (%.2f m/s since the start)" % lidar_speed
+        elif len(imu) and self.observe(imu):
             why = "the IMU shows motion after %.2f s at rest" % self.span()
         elif jump > cfg.zupt_motion:
             why = "LiDAR correction of %.2f m in one scan" % jump
