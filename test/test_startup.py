@@ -55,7 +55,9 @@ def test_moving_start_attitude_from_imu_and_lidar_velocity():
     x1, P1 = rest.moving_gravity(x, np.eye(18) * 1e-4, _imu(acc=f, gyro=w), 1.0)
     np.testing.assert_allclose(x1.R @ g_b, [0.0, 0.0, -9.81], atol=1e-9)
     np.testing.assert_allclose(x1.R.T @ x1.v, v_b, atol=1e-9)  # the body velocity is kept
-    assert np.allclose(np.diag(P1)[15:18], cfg.moving_gravity_sigma ** 2) and P1[0, 15] == 0.0
+    Pg = P1[15:18, 15:18]
+    assert np.allclose(Pg[:2, :2], np.eye(2) * cfg.moving_gravity_sigma ** 2) and Pg[2, 2] == pytest.approx(1e-5)
+    assert P1[0, 15] == 0.0  # the tilt of g opens, |g| does not
     # the naive attitude from the accelerometer alone is off by the centripetal acceleration (~0.15 rad here)
     assert np.linalg.norm(np.cross(f / np.linalg.norm(f), -g_b / 9.81)) > 0.1
 
@@ -91,8 +93,8 @@ def _run(rec, cfg, monkeypatch):
     return pipe, res, np.array(zupts)
 
 
-@pytest.mark.parametrize("scene,seed,lidar,crop,bound,first_bound", [("street", 0, "hdl32", 4.0, 0.018, 0.036),
-                                                                     ("campus", 1, "os1-64", 4.0, 0.015, 0.027)])
+@pytest.mark.parametrize("scene,seed,lidar,crop,bound,first_bound", [("street", 0, "hdl32", 4.0, 0.012, 0.018),
+                                                                     ("campus", 1, "os1-64", 4.0, 0.013, 0.021)])
 def test_a_moving_start_is_tracked_from_its_first_scan(scene, seed, lidar, crop, bound, first_bound, monkeypatch):
     """The drive from t = crop on, once cropped (the vehicle at > 2 m/s in its first scan, the IMU window looks
     static or turning) and once with its rest before (the twin, its ATE over the same window): the moving start

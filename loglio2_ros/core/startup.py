@@ -72,7 +72,8 @@ class StartupRest:
         The accelerometer reads f = a - g_b (body frame); moving with body velocity v_b = R^T v at body rate w,
         a = w x v_b (the along-track acceleration is left to the filter), so g_b = w x v_b - mean f. The world
         stays gravity-aligned: R (and v) are turned by the smallest rotation taking R (-g_b) onto +z; the gravity
-        covariance opens to moving_gravity_sigma^2 (m/s^2)^2 (world, no cross terms) for the along-track rest."""
+        covariance opens to moving_gravity_sigma^2 (m/s^2)^2 across g (its tilt; no cross terms) for the
+        along-track rest, |g| keeps the initial 1e-5."""
         if len(imu) == 0:
             return state, P
         w = imu.gyro.mean(axis=0) - state.bg
@@ -86,7 +87,8 @@ class StartupRest:
         P = P.copy()
         P[15:18, :] = 0.0
         P[:, 15:18] = 0.0
-        P[15:18, 15:18] = np.eye(3) * self.cfg.moving_gravity_sigma ** 2
+        u = state.g / np.linalg.norm(state.g)  # tilt only: |g| keeps its initial variance
+        P[15:18, 15:18] = (np.eye(3) - np.outer(u, u)) * self.cfg.moving_gravity_sigma ** 2 + np.outer(u, u) * 1e-5
         return state, P
 
     def begin(self, p0: np.ndarray, t0: float, moving: bool) -> None:
