@@ -255,7 +255,7 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         scans.append(Scan(stamp=stamp + time_offset, points=pts,
                           intensity=sw["intensity"], ring=sw["ring"] if has_ring else None,
                           time=col_off[sw["col"]] if has_time else None, time_unit="s" if has_time else "none",
-                          frame_id=LIDAR_FRAME, meta={"counters": sw["counters"]}))
+                          frame_id=LIDAR_FRAME))
     wall = time.perf_counter() - t_wall
     meta = {
         "scene": scene, "seed": int(seed), "duration": duration, "lidar": model.name, "n_cols": model.n_cols,
