@@ -276,3 +276,32 @@ def test_pipeline_without_a_time_field_keeps_its_accuracy():
     print(f"ATE with the time field {with_time:.4f} m, azimuth times {recovered:.4f} m, none {none:.4f} m")
     assert recovered <= 1.1 * with_time
     assert none > 1.8 * with_time
+
+
+def test_pipeline_summary_reports_the_normal_fraction_with_and_without_the_ring_field():
+    """The summary's normal_fraction (kept points with a Ring-FALS normal): with rings recovered from the point
+    order it stays within 5 % of the fraction the true ring field gives."""
+    import dataclasses
+
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.core.odometry import Pipeline
+
+    rec = generate("street", 4, 3.0, lidar="hdl32", n_cols=600)
+    cfg = Config.from_flat(rec.params)
+
+    def fraction(scans):
+        pipe = Pipeline(cfg)
+        pipe.add_imu_batch(rec.imu)
+        for s in scans:
+            pipe.add_scan(s)
+        pipe.flush()
+        summary = pipe.summary()
+        assert summary["counters"]["kept"] > 0
+        return summary["normal_fraction"], summary["counters"]["derived_rings"]
+
+    with_ring, derived = fraction(rec.scans)
+    without, derived_without = fraction([dataclasses.replace(s, ring=None) for s in rec.scans])
+    print(f"normal fraction with the ring field {with_ring:.4f}, rings recovered {without:.4f}")
+    assert derived == 0 and derived_without == len(rec.scans)
+    assert 0.5 < with_ring <= 1.0
+    assert without >= 0.95 * with_ring

@@ -32,8 +32,10 @@ log = logging.getLogger("loglio2_ros.odometry")
 
 STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total")
 # preprocess counters summed into the pipeline's counters
+# summed over the scans; normal_points / kept is the fraction of kept points with a Ring-FALS normal, derived_rings /
+# derived_times count the scans whose ring / time field was recovered, no_time_scans those left without times
 PREPROCESS_COUNTERS = ("nan_points", "blind_points", "far_points", "bad_ring_points", "filtered_points",
-                       "no_normal_points")
+                       "no_normal_points", "normal_points", "kept", "derived_rings", "derived_times", "no_time_scans")
 
 
 @dataclass
@@ -119,14 +121,15 @@ class Estimator:
         clock = time.perf_counter()
         ps = pre.preprocess(scan, blind=cfg.preprocess.blind, point_filter_num=cfg.preprocess.point_filter_num,
                             n_rings=cfg.preprocess.scan_line, n_cols=cfg.preprocess.Horizon_SCAN,
-                            compute_normals=cfg.normal.compute_normal, max_range=cfg.preprocess.max_range)
+                            compute_normals=cfg.normal.compute_normal, max_range=cfg.preprocess.max_range,
+                            scan_rate=cfg.preprocess.scan_rate, deskewed=cfg.preprocess.deskewed,
+                            time_from_azimuth=cfg.preprocess.time_from_azimuth,
+                            ring_recovery=cfg.preprocess.ring_recovery)
         for k in PREPROCESS_COUNTERS:
             if k in ps.counters:
                 self.counters[k] += int(ps.counters[k])
-        if ps.counters.get("derived_rings"):
-            self._warn_once("rings", "cloud has no ring field: rings derived from elevation angles")
-        if not ps.has_time and cfg.odometry.undistort:
-            self._warn_once("notime", "cloud has no per-point time field: no undistortion")
+        if not ps.has_time and cfg.odometry.undistort and not cfg.preprocess.deskewed:
+            self._warn_once("notime", "cloud has no per-point time field and none could be recovered: no undistortion")
         if scan.time_unit_detected:
             self._warn_once("time_unit", "preprocess.timestamp_unit forces the per-point times to '%s', but their "
                                          "spread looks like '%s' (set -1 to detect the unit)",
