@@ -6,7 +6,7 @@ import pytest
 from loglio2_ros.bench.lufa import relative_errors, simulate_scene
 from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, IncrementalPlane, plane_apply_rigorous_moments_nb,
                                     plane_apply_rigorous_nb, plane_flip_normal_nb, plane_lufa_step_nb,
-                                    plane_moments_add_nb, plane_rigorous_nb, plane_update_batch_nb,
+                                    plane_moments_add_nb, plane_rigorous_nb,
                                     plane_welford_nb, rigorous_plane_covariance)
 
 
@@ -171,40 +171,34 @@ def test_policy_counts_and_threshold_trip():
     assert tight.lufa_updates == 0 and tight.rigorous_updates == 101  # the increment test always trips
 
 
-def test_batch_kernel_many_planes_matches_single_planes():
+def test_the_map_runs_the_same_policy_as_incremental_plane():
+    """One voxel of the map and an IncrementalPlane fed the same scans: the same recomputes, LUFA steps and
+    statistics (the moments' origins differ: voxel centre / first point, so equal to rounding)."""
+    from loglio2_ros.core.voxel_map import VoxelMap
+
     rng = np.random.default_rng(9)
-    planes = [_patch(rng, 260, extent=(6.0, 3.0)) for _ in range(3)]
-    n_min, n_ctn, n_max = 50, 20, 240
-    ref = []
-    for P, C in planes:
-        pl = IncrementalPlane(n_min, n_ctn, n_max)
-        for s in range(0, 260, 13):  # scans of 13 points
-            pl.add_batch(P[s:s + 13], C[s:s + 13])
-        ref.append(pl)
-    # the same scans, all planes interleaved in one batch kernel call per scan
-    Pn = 3
-    state = dict(count=np.zeros(Pn, np.int64), center=np.zeros((Pn, 3)), A=np.zeros((Pn, 3, 3)),
-                 evals=np.zeros((Pn, 3)), evecs=np.zeros((Pn, 3, 3)), cov6=np.zeros((Pn, 6, 6)),
-                 eigvar=np.zeros((Pn, 3)), n_since=np.zeros(Pn, np.int64), needs=np.zeros(Pn, np.bool_))
-    ignored = 0
-    for s in range(0, 260, 13):
-        idx = np.repeat(np.arange(Pn), 13).reshape(Pn, 13).T.ravel()  # interleaved
-        pts = np.stack([planes[i][0][s:s + 13] for i in range(Pn)], axis=1).reshape(-1, 3)
-        cvs = np.stack([planes[i][1][s:s + 13] for i in range(Pn)], axis=1).reshape(-1, 3, 3)
-        status = np.zeros(len(idx), np.int64)
-        ignored += plane_update_batch_nb(idx, pts, cvs, state["count"], state["center"], state["A"],
-                                         state["evals"], state["evecs"], state["cov6"], state["eigvar"],
-                                         state["n_since"], state["needs"], n_min, n_ctn, n_max, 1e-3, 1e-3,
-                                         status)
-        for i in np.flatnonzero(state["needs"]):
-            k = state["count"][i]
-            plane_apply_rigorous_nb(planes[i][0][:k], planes[i][1][:k], state["center"][i], state["A"][i],
-                                    state["evals"][i], state["evecs"][i], state["cov6"][i], state["eigvar"][i])
-            state["n_since"][i] = 0
-            state["needs"][i] = False
-    assert ignored == 3 * 20
-    for i, pl in enumerate(ref):
-        assert state["count"][i] == pl.count == n_max
-        assert np.allclose(state["cov6"][i], pl.cov, rtol=1e-12, atol=0)
-        assert np.allclose(state["eigvar"][i], pl.eigenvalue_var, rtol=1e-12, atol=0)
-        assert np.allclose(state["evecs"][i], pl.evecs, rtol=1e-12, atol=1e-15)
+    n_min, n_ctn, n_max, N = 50, 20, 500, 520
+    uv = rng.uniform(-1.0, 1.0, (N, 2)) * [1.0, 0.4]
+    P = np.c_[uv, rng.normal(0.0, 0.01, N)] @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T * 0.5 + 2.0
+    L = rng.normal(size=(N, 3, 3)) * 0.01
+    C = L @ L.transpose(0, 2, 1) + 1e-5 * np.eye(3)
+    vm = VoxelMap(voxel_size=4.0, max_layer=0, layer_point_size=[5], n_min=n_min, n_ctn=n_ctn,
+                  max_points_size=n_max, update_size_threshold=0)
+    pl = IncrementalPlane(n_min, n_ctn, n_max)
+    for s in range(0, N, 13):  # scans of 13 points
+        vm.update(P[s:s + 13], C[s:s + 13])
+        pl.add_batch(P[s:s + 13], C[s:s + 13])
+    st = vm.stats()
+    assert st["roots"] == 1 and st["planes"] == 1 and st["dropped_frozen"] == pl.ignored == 20
+    assert st["rigorous_updates"] == pl.rigorous_updates and st["ctn_forced"] > 0
+    assert st["lufa_steps"] - st["lufa_failed"] == pl.lufa_updates > 100
+    m = vm.planes()
+    assert m["count"][0] == pl.count == n_max
+    sg = np.sign(m["normal"][0] @ pl.normal)
+    cov = pl.cov.copy()
+    cov[:3, 3:] *= sg
+    cov[3:, :3] *= sg
+    np.testing.assert_allclose(m["cov6"][0], cov, rtol=0, atol=5e-15 * np.abs(cov).max())
+    np.testing.assert_allclose(m["eigvar"][0], pl.eigenvalue_var, rtol=1e-12)
+    np.testing.assert_allclose(m["center"][0], pl.center, rtol=1e-15)
+

@@ -387,16 +387,16 @@ def test_pruning_bounds_the_map_and_reports_removed_planes():
     vm.prune(sensor, force=True)
     st = vm.stats()
     # every remaining root centre is within det_range of the last position
-    centers = vm._nodes["vcenter"][np.array(list(vm._dict.values()))]
+    centers = vm._store.nodes.vcenter[np.array(list(vm._dict.values()))]
     assert np.all(np.linalg.norm(centers - sensor, axis=1) <= 30.0)
     assert st["pruned_roots"] > 0 and n_removed > 0
     # the map holds a bounded window: (2 * 30 m) x 6 m of ground at 1.6 m roots, not the 136 m driven
     assert max_roots <= (2 * 31 / 1.6 + 2) * (6 / 1.6 + 2)
     # freed nodes are reused: the high-water mark stays near the live count, far below all ever created
-    from loglio2_ros.core import voxel_map_kernels as K
-    created = vm._meta[K.M_UID]
+    from loglio2_ros.core import voxel_map_storage as St
+    created = vm._store.meta[St.M_UID]
     assert created > 300
-    assert vm._meta[K.M_NODE_HWM] < 0.7 * created
+    assert vm._store.meta[St.M_NODE_HWM] < 0.7 * created
 
 
 def test_export_basis_extents_and_changed_only():
@@ -501,7 +501,7 @@ def test_storage_grows_without_losing_state():
 @pytest.mark.parametrize("n", [1, 2, 31, 32, 33, 1000, 5821])
 def test_insertion_order_sort_is_stable(n):
     """The map's insertion-order sort equals numpy's stable sort by root key (ties keep their order)."""
-    from loglio2_ros.core.voxel_map_kernels import _merge_sort_by
+    from loglio2_ros.core.voxel_map_update import _merge_sort_by
     rng = np.random.default_rng(n)
     key = np.repeat(rng.integers(0, 40, n // 3 + 1), 3)[:n].astype(np.int64)  # short runs, many ties
     key[rng.random(n) < 0.2] = 7  # and ties far apart

@@ -2,8 +2,9 @@
 
 A 20 m x 20 m slightly uneven plane with a random centre and normal, 20 LiDARs on one side within 100 m
 of its centre, 50 points each; noisy poses and ranges; point covariances by eq. (5) propagated to the
-world with the pose uncertainty. Points are added one at a time; after each, LUFA (with the §VI-C policy,
-n_min = 200, n_ctn = 100) and the rigorous form (eqs. (11), (13)) are recorded with the time each takes.
+world with the pose uncertainty. Points are added one at a time to a `plane.IncrementalPlane` (the §VI-C policy
+the voxel map runs, n_min = 200, n_ctn = 100: LUFA, and the exact recompute from moments); after each, its
+statistics and those of the O(n) rigorous form (eqs. (11), (13)) are recorded with the time each takes.
 """
 import json
 import logging
@@ -13,8 +14,8 @@ import numpy as np
 from numba import njit
 
 from ..core import so3
-from ..core.plane import (STATUS_LUFA, STATUS_RIGOROUS, plane_apply_rigorous_nb, plane_lufa_step_nb,
-                          plane_rigorous_nb, plane_update_batch_nb)
+from ..core.plane import (MOM_SIZE, MOM_WS, IncrementalPlane, plane_apply_rigorous_moments_nb, plane_lufa_step_nb,
+                          plane_moments_add_nb, plane_rigorous_nb)
 from ..core.uncertainty import point_covariance, world_covariance
 
 log = logging.getLogger(__name__)
@@ -93,6 +94,24 @@ def _repeat_lufa(reps, k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lt, n
     return acc
 
 
+@njit(cache=True, nogil=True)
+def _repeat_moments(reps, pts, covs, n):
+    """The rigorous recompute from moments of points[:n] (moments about the first point), reps times."""
+    mom = np.zeros((1, MOM_SIZE))
+    for j in range(n):
+        plane_moments_add_nb(mom, 0, pts[j, 0] - pts[0, 0], pts[j, 1] - pts[0, 1], pts[j, 2] - pts[0, 2],
+                             covs[j, 0, 0], 0.5 * (covs[j, 0, 1] + covs[j, 1, 0]), 0.5 * (covs[j, 0, 2] + covs[j, 2, 0]),
+                             covs[j, 1, 1], 0.5 * (covs[j, 1, 2] + covs[j, 2, 1]), covs[j, 2, 2])
+    center, A, evals, evecs = np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros((3, 3))
+    cov6, eigvar, ws = np.zeros((6, 6)), np.zeros(3), np.zeros(MOM_WS)
+    acc = 0.0
+    for _ in range(reps):
+        evecs[:, :] = 0.0
+        plane_apply_rigorous_moments_nb(mom[0], n, pts[0], center, A, evals, evecs, cov6, eigvar, ws)
+        acc += cov6[0, 0]
+    return acc
+
+
 def _best_time(fn, reps, repeats=3):
     best = np.inf
     for _ in range(repeats):
@@ -104,57 +123,47 @@ def _best_time(fn, reps, repeats=3):
 
 def run_experiment(points, covs, n_min=200, n_ctn=100, n_max=None, lambda_threshold=1e-3,
                    normal_threshold=1e-3, timing=True, timing_stride=1):
-    """Add the points one by one; record LUFA (policy) and rigorous statistics after each.
+    """Add the points one by one to an IncrementalPlane; record its statistics and the rigorous ones after each.
 
     Returns a dict of arrays indexed by n = 1..N: eigvar_lufa/eigvar_rig (N, 3), trace_lufa/trace_rig (N,),
-    status (N,) (1 = LUFA step, 2 = rigorous), and, with timing, in seconds (NaN where not timed; every
-    `timing_stride`-th n plus every rigorous step of the policy): t_rig (the rigorous recompute at n),
-    t_step (one LUFA kernel step n-1 -> n, n > n_min) and t_lufa (what the policy spent on point n).
+    status (N,) (1 = LUFA step, 2 = rigorous recompute), and, with timing, in seconds (NaN where not timed; every
+    `timing_stride`-th n plus every rigorous step of the policy): t_rig (the O(n) rigorous form at n), t_mom (the
+    recompute from moments at n, what the policy runs), t_step (one LUFA kernel step n-1 -> n, n > n_min) and
+    t_lufa (what the policy spent on point n: t_step or t_mom).
     """
     N = points.shape[0]
     n_max = N if n_max is None else n_max
-    st = dict(count=np.zeros(1, np.int64), center=np.zeros((1, 3)), A=np.zeros((1, 3, 3)),
-              evals=np.zeros((1, 3)), evecs=np.zeros((1, 3, 3)), cov6=np.zeros((1, 6, 6)),
-              eigvar=np.zeros((1, 3)), n_since=np.zeros(1, np.int64), needs=np.zeros(1, np.bool_))
+    plane = IncrementalPlane(n_min, n_ctn, n_max, lambda_threshold, normal_threshold)
     out = dict(eigvar_lufa=np.full((N, 3), np.nan), eigvar_rig=np.full((N, 3), np.nan),
                trace_lufa=np.full(N, np.nan), trace_rig=np.full(N, np.nan), status=np.zeros(N, np.int64),
-               t_lufa=np.full(N, np.nan), t_rig=np.full(N, np.nan), t_step=np.full(N, np.nan))
-    idx = np.zeros(1, np.int64)
-    status = np.zeros(1, np.int64)
+               t_lufa=np.full(N, np.nan), t_rig=np.full(N, np.nan), t_mom=np.full(N, np.nan),
+               t_step=np.full(N, np.nan))
     for j in range(N):
         n = j + 1
         if n > n_max:
             break
-        prev = {k: v.copy() for k, v in st.items()}
-        plane_update_batch_nb(idx, points[j:j + 1], covs[j:j + 1], st["count"], st["center"], st["A"],
-                              st["evals"], st["evecs"], st["cov6"], st["eigvar"], st["n_since"], st["needs"],
-                              n_min, n_ctn, n_max, lambda_threshold, normal_threshold, status)
-        out["status"][j] = status[0]
-        if st["needs"][0] and n >= 3:
-            plane_apply_rigorous_nb(points[:n], covs[:n], st["center"][0], st["A"][0], st["evals"][0],
-                                    st["evecs"][0], st["cov6"][0], st["eigvar"][0])
-            st["n_since"][0] = 0
-            st["needs"][0] = False
-        out["eigvar_lufa"][j] = st["eigvar"][0]
-        out["trace_lufa"][j] = np.trace(st["cov6"][0][:3, :3])
+        prev = (plane.center.copy(), plane.A.copy(), plane.eigenvalues.copy(), plane.evecs.copy(), plane.cov.copy(),
+                plane.eigenvalue_var.copy())
+        st = plane.add(points[j], covs[j])
+        out["status"][j] = 1 if st == "lufa" else 2
+        out["eigvar_lufa"][j] = plane.eigenvalue_var
+        out["trace_lufa"][j] = np.trace(plane.cov[:3, :3])
         if n >= 3:
             _, _, _, _, C6, ev = plane_rigorous_nb(points[:n], covs[:n])
             out["eigvar_rig"][j] = ev
             out["trace_rig"][j] = np.trace(C6[:3, :3])
-        if timing and n >= 3 and (n % timing_stride == 0 or status[0] == STATUS_RIGOROUS or n in (250, 500, 1000)):
+        if timing and n >= 3 and (n % timing_stride == 0 or st == "rigorous" or n in (250, 500, 1000)):
             pts_n, cov_n = points[:n], covs[:n]
             reps_r = max(3, int(20000 // n))
-            t_rig = _best_time(lambda: _repeat_rigorous(reps_r, pts_n, cov_n), reps_r)
-            out["t_rig"][j] = t_rig
+            out["t_rig"][j] = _best_time(lambda: _repeat_rigorous(reps_r, pts_n, cov_n), reps_r)
+            out["t_mom"][j] = _best_time(lambda: _repeat_moments(400, pts_n, cov_n, n), 400)
             if n > n_min:  # the LUFA kernel from the previous state, whatever the policy did at this n
-                args = (n, prev["center"][0], prev["A"][0], prev["evals"][0], prev["evecs"][0], prev["cov6"][0],
-                        prev["eigvar"][0], points[j], covs[j], lambda_threshold, normal_threshold)
+                args = (n,) + prev + (points[j], covs[j], lambda_threshold, normal_threshold)
                 reps = 400
                 t_step = _best_time(lambda: _repeat_lufa(reps, *args, True), reps)
                 t_copy = _best_time(lambda: _repeat_lufa(reps, *args, False), reps)
                 out["t_step"][j] = max(t_step - t_copy, 0.0)
-            # the policy's cost for this point: the LUFA step, or Welford + the full recompute
-            out["t_lufa"][j] = out["t_step"][j] if status[0] == STATUS_LUFA else t_rig
+            out["t_lufa"][j] = out["t_step"][j] if st == "lufa" else out["t_mom"][j]
     return out
 
 
@@ -176,14 +185,15 @@ def summarize(res, n_min=200, checkpoints=(250, 500, 1000)):
         if n <= len(res["t_rig"]) and np.isfinite(res["t_rig"][n - 1]):
             tl, tr = float(res["t_step"][n - 1]), float(res["t_rig"][n - 1])
             timing[str(n)] = dict(lufa_step_us=1e6 * tl, rigorous_us=1e6 * tr,
+                                  moments_us=1e6 * float(res["t_mom"][n - 1]),
                                   ratio=tr / tl if tl > 0 else float("inf"),
                                   policy_us=1e6 * float(res["t_lufa"][n - 1]),
-                                  policy_step=("lufa" if res["status"][n - 1] == STATUS_LUFA else "rigorous"))
+                                  policy_step=("lufa" if res["status"][n - 1] == 1 else "rigorous"))
     lufa_t = res["t_step"][np.isfinite(res["t_step"])]
     return dict(accuracy=acc, timing=timing,
                 lufa_step_us_median=1e6 * float(np.median(lufa_t)) if lufa_t.size else None,
-                rigorous_steps=int((res["status"] == STATUS_RIGOROUS).sum()),
-                lufa_steps=int((res["status"] == STATUS_LUFA).sum()))
+                rigorous_steps=int((res["status"] == 2).sum()),
+                lufa_steps=int((res["status"] == 1).sum()))
 
 
 def plot(res, path, n_min=200):
@@ -213,6 +223,8 @@ def plot(res, path, n_min=200):
     ax.plot(n[ok], 1e6 * res["t_rig"][ok], "k-", lw=1, label="rigorous (BALM), per point")
     ok = np.isfinite(res["t_lufa"])
     ax.plot(n[ok], 1e6 * res["t_lufa"][ok], "r-", lw=1, label="LUFA policy (n_min = 200, n_ctn = 100), per point")
+    ok = np.isfinite(res["t_mom"])
+    ax.plot(n[ok], 1e6 * res["t_mom"][ok], "b:", lw=1, label="rigorous from moments, O(1)")
     ax.set_xlabel("number of points n")
     ax.set_ylabel("time per added point (us)")
     ax.set_title("Fig. 6: processing time (numba, single thread)")
@@ -248,7 +260,8 @@ def run_cli(args):
     print("time per added point:")
     for n, t in summary["timing"].items():
         print(f"  n = {n:>4s}: LUFA step {t['lufa_step_us']:6.2f} us   rigorous {t['rigorous_us']:7.2f} us   "
-              f"ratio {t['ratio']:5.1f}x   (policy: {t['policy_step']}, {t['policy_us']:.2f} us)")
+              f"ratio {t['ratio']:5.1f}x   from moments {t['moments_us']:6.2f} us   "
+              f"(policy: {t['policy_step']}, {t['policy_us']:.2f} us)")
     print(f"  LUFA steps {summary['lufa_steps']}, rigorous steps {summary['rigorous_steps']}, "
           f"median LUFA step {summary['lufa_step_us_median']:.2f} us")
     if getattr(args, "json", None):

@@ -6,7 +6,9 @@ from moments the voxel accumulates, so a refit never reads the stored points) be
 ``n_min``, after ``n_ctn`` consecutive LUFA steps, when the increment test fails and at ``n_max``;
 LUFA (eqs. (12), (15)-(20)) once per added point otherwise. Association returns, per point, the
 best plane by likelihood with the residual of eq. (22) and its variance.
-All per-point / per-voxel work runs in the numba kernels of ``voxel_map_kernels``.
+All per-point / per-voxel work runs in numba kernels on the named storage of ``voxel_map_storage``: insertion and
+the update policy in ``voxel_map_update``, association in ``voxel_map_association``, read-out in
+``voxel_map_export``.
 """
 import logging
 from typing import NamedTuple
@@ -15,34 +17,13 @@ import numpy as np
 from numba import types
 from numba.typed import Dict
 
-from loglio2_ros.core import voxel_map_kernels as K
+from loglio2_ros.core import voxel_map_storage as St
+from loglio2_ros.core.voxel_map_association import associate_kernel
+from loglio2_ros.core.voxel_map_export import export_kernel, stats_kernel
+from loglio2_ros.core.plane import MOM_WS, plane_lufa_step_nb, plane_recompute_nb
+from loglio2_ros.core.voxel_map_update import _merge_sort_by, insert_points, prepare_batch, process_dirty, split_node
 
 log = logging.getLogger(__name__)
-
-_NODE_FIELDS = (
-    # name, trailing shape, dtype, fill
-    ("layer", (), np.int64, 0),
-    ("vcenter", (3,), np.float64, 0.0),
-    ("child", (8,), np.int64, -1),
-    ("state", (), np.int64, 0),
-    ("count", (), np.int64, 0),
-    ("stored", (), np.int64, 0),
-    ("head", (), np.int64, -1),
-    ("tail", (), np.int64, -1),
-    ("lufa", (), np.int64, 0),
-    ("uid", (), np.int64, 0),
-    ("key", (), np.int64, -1),
-    ("view", (3,), np.float64, 0.0),
-    ("center", (3,), np.float64, 0.0),
-    ("A", (3, 3), np.float64, 0.0),
-    ("evals", (3,), np.float64, 0.0),
-    ("evecs", (3, 3), np.float64, 0.0),
-    ("cov6", (6, 6), np.float64, 0.0),
-    ("eigvar", (3,), np.float64, 0.0),
-    ("flags", (K.N_FLAGS,), np.uint8, 0),
-    ("pending", (), np.int64, 0),
-    ("mom", (K.MOM_SIZE,), np.float64, 0.0),     # moments of the points about vcenter (plane.MOM_SIZE)
-)
 
 
 class Association(NamedTuple):
@@ -103,33 +84,33 @@ class VoxelMap:
         self.mode = mode
         self.check_normal = bool(check_normal)
         self.prune_step = 0.05 * self.det_range if prune_step is None else float(prune_step)
-        self._ip = np.zeros(K.N_IP, dtype=np.int64)
-        self._ip[K.I_MAX_LAYER] = self.max_layer
-        self._ip[K.I_N_MAX] = self.max_points_size
-        self._ip[K.I_N_MIN] = self.n_min
-        self._ip[K.I_N_CTN] = self.n_ctn
-        self._ip[K.I_MODE] = 0 if mode == "lufa" else 1
+        ip = np.zeros(St.N_IP, dtype=np.int64)
+        ip[St.I_MAX_LAYER] = self.max_layer
+        ip[St.I_N_MAX] = self.max_points_size
+        ip[St.I_N_MIN] = self.n_min
+        ip[St.I_N_CTN] = self.n_ctn
+        ip[St.I_MODE] = 0 if mode == "lufa" else 1
         if update_size_threshold < 0:
             raise ValueError("update_size_threshold must be >= 0")
         self.update_size_threshold = int(update_size_threshold)
-        self._ip[K.I_REFIT] = self.update_size_threshold
-        self._fp = np.zeros(K.N_FP)
-        self._fp[K.P_VOXEL] = self.voxel_size
-        self._fp[K.P_PLANAR] = self.plannar_threshold
-        self._fp[K.P_LAMBDA_THR] = float(lambda_threshold)
-        self._fp[K.P_NORMAL_THR] = float(normal_threshold)
-        self._fp[K.P_SIGMA_NUM] = float(sigma_num)
-        self._fp[K.P_INPLANE_K] = float(inplane_k)
+        ip[St.I_REFIT] = self.update_size_threshold
+        fp = np.zeros(St.N_FP)
+        fp[St.P_VOXEL] = self.voxel_size
+        fp[St.P_PLANAR] = self.plannar_threshold
+        fp[St.P_LAMBDA_THR] = float(lambda_threshold)
+        fp[St.P_NORMAL_THR] = float(normal_threshold)
+        fp[St.P_SIGMA_NUM] = float(sigma_num)
+        fp[St.P_INPLANE_K] = float(inplane_k)
         # margins that make one kernel step safe without reallocating
         self._ins_node_margin = self.max_layer + 2
         self._ins_chunk_margin = 2
         self._dirty_node_margin = 9
-        self._dirty_chunk_margin = self.max_points_size // K.CHUNK + 10
+        self._dirty_chunk_margin = self.max_points_size // St.CHUNK + 10
 
-        self._meta = np.zeros(K.N_META, dtype=np.int64)
-        self._nodes = {}
-        self._alloc_nodes(max(int(initial_nodes), 16))
-        self._alloc_chunks(max(int(initial_chunks), self._dirty_chunk_margin + 8))
+        nodes, planes = St.new_nodes(max(int(initial_nodes), 16))
+        pool = St.new_pool(max(int(initial_chunks), self._dirty_chunk_margin + 8))
+        self._store = St.MapStore(nodes=nodes, planes=planes, pool=pool, meta=np.zeros(St.N_META, dtype=np.int64),
+                                  ip=ip, fp=fp, lps=lps)
         self._dict = Dict.empty(key_type=types.int64, value_type=types.int64)
         self._views_buf = np.empty((0, 3))
         self._order_buf = np.empty(0, dtype=np.int64)
@@ -141,55 +122,13 @@ class VoxelMap:
         self._n_updates = 0
 
     # ------------------------------------------------------------------ storage
-    def _alloc_nodes(self, cap):
-        old = self._nodes
-        new = {}
-        for name, shape, dtype, fill in _NODE_FIELDS:
-            # zero fill through calloc: pages of unused capacity are never touched (no RSS, no cost)
-            a = np.zeros((cap,) + shape, dtype=dtype) if fill == 0 else np.full((cap,) + shape, fill, dtype=dtype)
-            if name in old:
-                n = old[name].shape[0]
-                a[:n] = old[name]
-            new[name] = a
-        for name in ("free_nodes", "dirty", "removed"):
-            a = np.zeros(cap, dtype=np.int64)
-            if name in old:
-                a[:old[name].shape[0]] = old[name]
-            new[name] = a
-        self._nodes = new
-        self._S = tuple(new[f[0]] for f in _NODE_FIELDS)
-        self._node_cap = cap
-
-    def _alloc_chunks(self, cap):
-        old = getattr(self, "_chunks", None)
-        nxt = np.full(cap, -1, dtype=np.int64)
-        pts = np.zeros((cap * K.CHUNK, 3))
-        cov = np.zeros((cap * K.CHUNK, 3, 3))
-        view = np.zeros((cap * K.CHUNK, 3))
-        free = np.zeros(cap, dtype=np.int64)
-        if old is not None:
-            n = old[0].shape[0]
-            nxt[:n] = old[0]
-            pts[:n * K.CHUNK] = old[1]
-            cov[:n * K.CHUNK] = old[2]
-            view[:n * K.CHUNK] = old[3]
-            free[:n] = self._free_chunks
-        self._chunks = (nxt, pts, cov, view)
-        self._free_chunks = free
-        self._chunk_cap = cap
-
     def _grow(self, node_margin, chunk_margin):
-        m = self._meta
-        free_n = m[K.M_NODE_FREE] + self._node_cap - m[K.M_NODE_HWM]
-        free_c = m[K.M_CHUNK_FREE] + self._chunk_cap - m[K.M_CHUNK_HWM]
-        if free_n < node_margin:
-            cap = max(2 * self._node_cap, self._node_cap + node_margin)
-            log.debug("voxel map: growing node storage %d -> %d", self._node_cap, cap)
-            self._alloc_nodes(cap)
-        if free_c < chunk_margin:
-            cap = max(2 * self._chunk_cap, self._chunk_cap + chunk_margin)
-            log.debug("voxel map: growing point pool %d -> %d chunks", self._chunk_cap, cap)
-            self._alloc_chunks(cap)
+        old = self._store
+        self._store = St.grow_store(old, node_margin, chunk_margin)
+        if self._store.nodes is not old.nodes:
+            log.debug("voxel map: node storage grown to %d", self._store.nodes.layer.shape[0])
+        if self._store.pool is not old.pool:
+            log.debug("voxel map: point pool grown to %d chunks", self._store.pool.next.shape[0])
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -210,7 +149,7 @@ class VoxelMap:
         for this batch (inserted, dropped, rigorous recomputes, LUFA steps, splits, new roots).
         """
         p, c = self._check_points(points_w, covs_w)
-        before = self._meta.copy()
+        before = self._store.meta.copy()
         N = p.shape[0]
         if self._views_buf.shape[0] < N:
             cap = max(N, 2 * self._views_buf.shape[0])
@@ -226,7 +165,7 @@ class VoxelMap:
             nw = self._no_normals
         use_sensor = sensor_pos is not None
         sensor = (np.asarray(sensor_pos, dtype=np.float64).reshape(3) if use_sensor else self._no_sensor)
-        n_ok = K.prepare_batch(p, c, nw, use_normals, sensor, use_sensor, self.voxel_size, views,
+        n_ok = prepare_batch(p, c, nw, use_normals, sensor, use_sensor, self.voxel_size, views,
                                self._order_buf)
         order = self._order_buf[:n_ok]
         n_bad = N - n_ok
@@ -237,33 +176,28 @@ class VoxelMap:
         n = order.shape[0]
         while t < n:
             self._grow(self._ins_node_margin + 1, self._ins_chunk_margin + 1)
-            t = K.insert_points(self._S, self._chunks, self._meta, self._nodes["free_nodes"],
-                                self._free_chunks, self._nodes["dirty"], self._dict, self._ip,
-                                self._fp, self.layer_point_size, p, c, views, order, t,
-                                self._ins_node_margin, self._ins_chunk_margin)
+            t = insert_points(self._store, self._dict, p, c, views, order, t, self._ins_node_margin,
+                              self._ins_chunk_margin)
         while True:
             self._grow(self._dirty_node_margin + 1, self._dirty_chunk_margin + 1)
-            done = K.process_dirty(self._S, self._chunks, self._meta, self._nodes["free_nodes"],
-                                   self._free_chunks, self._nodes["dirty"], self._nodes["removed"],
-                                   self._ip, self._fp, self.layer_point_size, self._dirty_node_margin,
-                                   self._dirty_chunk_margin)
+            done = process_dirty(self._store, self._dirty_node_margin, self._dirty_chunk_margin)
             if done:
                 break
         self._n_inserted += int(p.shape[0])
         self._n_updates += 1
-        d = self._meta - before
+        d = self._store.meta - before
         return {
             "points": int(p.shape[0]),
-            "absorbed": int(d[K.M_ABSORBED]),
+            "absorbed": int(d[St.M_ABSORBED]),
             "dropped_nonfinite": n_bad,
-            "dropped_frozen": int(d[K.M_FROZEN_DROP]),
-            "dropped_out_of_range": int(d[K.M_RANGE_DROP]),
-            "new_roots": int(d[K.M_NEW_ROOTS]),
-            "rigorous": int(d[K.M_RIGOROUS]),
-            "lufa": int(d[K.M_LUFA]),
-            "lufa_failed": int(d[K.M_LUFA_FAIL]),
-            "ctn_forced": int(d[K.M_CTN_FORCED]),
-            "splits": int(d[K.M_SPLITS]),
+            "dropped_frozen": int(d[St.M_FROZEN_DROP]),
+            "dropped_out_of_range": int(d[St.M_RANGE_DROP]),
+            "new_roots": int(d[St.M_NEW_ROOTS]),
+            "rigorous": int(d[St.M_RIGOROUS]),
+            "lufa": int(d[St.M_LUFA]),
+            "lufa_failed": int(d[St.M_LUFA_FAIL]),
+            "ctn_forced": int(d[St.M_CTN_FORCED]),
+            "splits": int(d[St.M_SPLITS]),
         }
 
     def associate(self, points_w, covs_w, sensor_pos=None, with_plane_cov=True):
@@ -282,8 +216,8 @@ class VoxelMap:
         use_sensor = sensor_pos is not None and self.check_normal
         sensor = (np.asarray(sensor_pos, dtype=np.float64).reshape(3) if sensor_pos is not None
                   else np.zeros(3))
-        K.associate_kernel(self._S, self._dict, self._fp, self._ip, p, c, use_sensor, sensor,
-                           valid, normal, center, residual, sigma2, plane_var, plane_cov, bool(with_plane_cov))
+        associate_kernel(self._store, self._dict, p, c, use_sensor, sensor, valid, normal, center, residual, sigma2,
+                         plane_var, plane_cov, bool(with_plane_cov))
         return Association(valid, normal, center, residual, sigma2, plane_var, plane_cov)
 
     def prune(self, position, force=False):
@@ -294,20 +228,16 @@ class VoxelMap:
                 and np.linalg.norm(pos - self._last_prune) < self.prune_step):
             return 0
         self._last_prune = pos.copy()
-        nf, freed = K.prune_kernel(self._S, self._chunks, self._meta, self._nodes["free_nodes"],
-                                   self._free_chunks, self._nodes["removed"], self._dict, self._fp,
-                                   self._ip, pos[0], pos[1], pos[2], self.det_range)
+        nf, freed = St.prune_kernel(self._store, self._dict, pos[0], pos[1], pos[2], self.det_range)
         if nf:
             log.debug("voxel map: pruned %d roots (%d nodes) beyond %.1f m", nf, freed, self.det_range)
         return int(nf)
 
     def stats(self):
         """Map statistics for summaries: voxels, planes, per-layer histograms, points, memory."""
-        nodes, planes, frozen, pts_leaves, pts_stored = K.stats_kernel(self._S, self._meta, self.max_layer)
-        m = self._meta
-        # storage in use (up to the high-water marks; capacity beyond them is reserved address space only)
-        nbytes = sum(a.nbytes for a in self._nodes.values()) * int(m[K.M_NODE_HWM]) // self._node_cap
-        nbytes += (sum(a.nbytes for a in self._chunks) + self._free_chunks.nbytes) * int(m[K.M_CHUNK_HWM]) // self._chunk_cap
+        nodes, planes, frozen, pts_leaves, pts_stored = stats_kernel(self._store)
+        m = self._store.meta
+        nbytes = St.store_nbytes(self._store)
         nbytes += 48 * len(self._dict)          # typed dict entry (key, value, hash, index) estimate
         return {
             "roots": len(self._dict),
@@ -317,20 +247,20 @@ class VoxelMap:
             "voxels_per_layer": nodes.tolist(),
             "planes_per_layer": planes.tolist(),
             "points_inserted": self._n_inserted,
-            "points_absorbed": int(m[K.M_ABSORBED]),
+            "points_absorbed": int(m[St.M_ABSORBED]),
             "points_in_leaves": int(pts_leaves),
             "points_stored": int(pts_stored),
             "dropped_nonfinite": self._n_nonfinite,
-            "dropped_frozen": int(m[K.M_FROZEN_DROP]),
-            "dropped_out_of_range": int(m[K.M_RANGE_DROP]),
-            "rigorous_updates": int(m[K.M_RIGOROUS]),
-            "lufa_steps": int(m[K.M_LUFA]),
-            "lufa_failed": int(m[K.M_LUFA_FAIL]),
-            "ctn_forced": int(m[K.M_CTN_FORCED]),
-            "splits": int(m[K.M_SPLITS]),
-            "pruned_roots": int(m[K.M_PRUNED_ROOTS]),
-            "node_capacity": self._node_cap,
-            "chunk_capacity": self._chunk_cap,
+            "dropped_frozen": int(m[St.M_FROZEN_DROP]),
+            "dropped_out_of_range": int(m[St.M_RANGE_DROP]),
+            "rigorous_updates": int(m[St.M_RIGOROUS]),
+            "lufa_steps": int(m[St.M_LUFA]),
+            "lufa_failed": int(m[St.M_LUFA_FAIL]),
+            "ctn_forced": int(m[St.M_CTN_FORCED]),
+            "splits": int(m[St.M_SPLITS]),
+            "pruned_roots": int(m[St.M_PRUNED_ROOTS]),
+            "node_capacity": int(self._store.nodes.layer.shape[0]),
+            "chunk_capacity": int(self._store.pool.next.shape[0]),
             "bytes": int(nbytes),
         }
 
@@ -342,11 +272,10 @@ class VoxelMap:
         normal covariance, layer (M,), changed (M,) bool, removed (R,) ids of planes gone since the
         last export.
         """
-        ids, centers, basis, extents, trace_nn, layers, changed = K.export_kernel(
-            self._S, self._meta, bool(changed_only))
-        nr = int(self._meta[K.M_REMOVED_N])
-        removed = self._nodes["removed"][:nr].copy()
-        self._meta[K.M_REMOVED_N] = 0
+        ids, centers, basis, extents, trace_nn, layers, changed = export_kernel(self._store, bool(changed_only))
+        m = self._store.meta
+        removed = self._store.nodes.removed[:int(m[St.M_REMOVED_N])].copy()
+        m[St.M_REMOVED_N] = 0
         if removed.size and ids.size:
             removed = removed[~np.isin(removed, ids)]     # re-planarised since: an update, not a removal
         return {"id": ids, "center": centers, "basis": basis, "extents": extents,
@@ -356,17 +285,33 @@ class VoxelMap:
     def planes(self):
         """All current planes as arrays (id, normal, center, evals, cov6, eigvar, count, layer, lufa_run =
         LUFA steps since the last rigorous recompute, voxel_center); does not touch the export flags."""
-        f = self._nodes["flags"]
-        hwm = int(self._meta[K.M_NODE_HWM])
-        sel = np.flatnonzero((f[:hwm, K.F_ALIVE] == 1) & (f[:hwm, K.F_FITTED] == 1)
-                             & (self._nodes["state"][:hwm] == K.PLANE))
-        nd = self._nodes
-        return {"id": nd["uid"][sel].copy(), "normal": nd["evecs"][sel, :, 0].copy(),
-                "center": nd["center"][sel].copy(), "evals": nd["evals"][sel].copy(),
-                "cov6": nd["cov6"][sel].copy(), "eigvar": nd["eigvar"][sel].copy(),
-                "count": nd["count"][sel].copy(), "layer": nd["layer"][sel].copy(),
-                "lufa_run": nd["lufa"][sel].copy(),
-                "voxel_center": nd["vcenter"][sel].copy()}
+        nd, pl = self._store.nodes, self._store.planes
+        hwm = int(self._store.meta[St.M_NODE_HWM])
+        sel = np.flatnonzero((nd.flags[:hwm, St.F_ALIVE] == 1) & (nd.flags[:hwm, St.F_FITTED] == 1)
+                             & (nd.state[:hwm] == St.PLANE))
+        return {"id": nd.uid[sel].copy(), "normal": pl.evecs[sel, :, 0].copy(),
+                "center": pl.center[sel].copy(), "evals": pl.evals[sel].copy(),
+                "cov6": pl.cov6[sel].copy(), "eigvar": pl.eigvar[sel].copy(),
+                "count": pl.count[sel].copy(), "layer": nd.layer[sel].copy(),
+                "lufa_run": pl.lufa_run[sel].copy(),
+                "voxel_center": nd.vcenter[sel].copy()}
 
     def __len__(self):
         return len(self._dict)
+
+
+def warm_up_callees() -> None:
+    """Compile (or load from numba's cache) the heavy callees of the map kernels with the signatures the kernels
+    pass them: the LUFA step, the rigorous recompute from moments, the insertion-order sort and the split (on a
+    throwaway map's root). For a process that fills the cache ahead of the one that runs the map."""
+    vm = VoxelMap()
+    M = vm._store
+    pts = np.random.default_rng(1).normal(size=(8, 3)) * [1.0, 1.0, 0.01]
+    covs = np.tile(np.eye(3) * 1e-4, (8, 1, 1))
+    pl = M.planes
+    plane_lufa_step_nb(np.int64(9), pl.center[0], pl.A[0], pl.evals[0], pl.evecs[0], pl.cov6[0], pl.eigvar[0],
+                       pts[0], covs[0], 1e-3, 1e-3)
+    pl.count[0] = 8
+    plane_recompute_nb(pl, np.int64(0), M.nodes.vcenter, np.zeros(MOM_WS))
+    _merge_sort_by(np.arange(4, dtype=np.int64), np.arange(4, dtype=np.int64), np.int64(4))
+    split_node(M, St.alloc_node(M, np.int64(0), 0.8, 0.8, 0.8))
