@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--n-cols", dest="n_cols", type=int, help="LiDAR columns (fewer: faster)")
     b.add_argument("--det-range", dest="det_range", type=float, help="override mapping.det_range")
     b.add_argument("--no-progress", dest="no_progress", action="store_true")
+
+    p = sub.add_parser("warmup", help="compile every numba kernel into the cache (for installers and Dockerfiles)")
+    p.add_argument("--no-progress", dest="no_progress", action="store_true")
     return parser
 
 
@@ -165,6 +168,9 @@ def _dispatch(args, parser) -> int:
             return run_node_replay(args)
         if args.command == "eval":
             from loglio2_ros.io.trajectory import run_cli
+            return run_cli(args)
+        if args.command == "warmup":
+            from loglio2_ros.warmup import run_cli
             return run_cli(args)
         if args.command == "bench":
             if args.bench is None:

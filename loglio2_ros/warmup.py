@@ -1,22 +1,28 @@
-"""JIT warm-up on the second core: a helper process compiles part of the pipeline's kernels.
+"""JIT warm-up: compile the pipeline's numba kernels into numba's on-disk cache before the first scans need them.
 
-With a cold numba cache the first scans of a fresh process wait for the compilation of every kernel, one after
-the other (numba compiles under a global lock, so threads cannot share the work). `start_background_warmup`
-starts one helper process that compiles, into the same on-disk cache, the plane kernels map insertion calls and
-the kernels the pipeline first needs at its second scan (IMU, association, covariances, downsampling) while
-this process compiles those of the first scan (Ring FALS, pre-processing, map insertion) as it reaches them;
-when this process gets to a kernel the helper has finished, numba loads it from the cache (cache files are
-written atomically). With a warm cache the helper is not started. It is skipped when numba's JIT is disabled
-or LOGLIO2_NO_BACKGROUND_JIT is set, stopped when this process exits, and leaves by itself when this process
-is killed.
+Two entry points, both used by the entry points of the package (CLI, node `main`), never by the core:
 
+- `warm_all` (`loglio2 warmup`): compiles every kernel a pipeline run uses, in every `odometry.mode`, with a
+  progress bar, for installers and Dockerfiles; a later process only loads them.
+- `start_background_warmup`: with a cold cache, starts one helper process that compiles the kernels the pipeline
+  needs a little later (the map's plane callees, then association, covariances, IMU, downsampling: `warm_back_half`)
+  while this process compiles those of the first scan as it reaches them (numba compiles under a global lock, so
+  threads cannot share the work; cache files are written atomically, so either process loads what the other
+  finished). Skipped when numba's JIT is disabled or LOGLIO2_NO_BACKGROUND_JIT is set; the helper is stopped when
+  this process exits and leaves by itself when this process is killed.
+
+The cache counts as warm once a warm-up (either entry point) has completed and written its marker file
+(`cache_marker`) for these sources, numba and Python; the marker sits beside numba's cache.
 `python -m loglio2_ros.warmup` runs the helper's work in the foreground (what the helper process runs).
 """
 import atexit
+import hashlib
 import logging
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 
@@ -24,23 +30,22 @@ log = logging.getLogger(__name__)
 
 _ENV_OFF = "LOGLIO2_NO_BACKGROUND_JIT"
 _started = None
+_PKG = Path(__file__).resolve().parent
 
 
 def warm_back_half() -> None:
     """Call, once, through the pipeline's own wrappers (they normalise dtypes and layouts, so the compiled
-    signatures are the pipeline's): the plane kernels that map insertion and refits call (the main process
-    reaches those kernels a few seconds in and then finds their heaviest callees cached), then the kernels the
-    pipeline first needs at its second scan, the one that takes longest to compile first: association, world
-    covariances, IMU propagation and undistortion, point covariances, downsampling, the point-to-plane
-    Jacobian, the state difference. Ring FALS, pre-processing and
-    the map kernels themselves are the main process's (it needs them at once)."""
-    from loglio2_ros.core import ieskf, preprocess
+    signatures are the pipeline's): the map's plane callees (`voxel_map.warm_up_callees`; the main process reaches
+    the map kernels a few seconds in and then finds their heaviest callees cached), then the kernels the pipeline
+    first needs at its second scan: association, world covariances, IMU propagation and undistortion, point
+    covariances, downsampling, the point-to-plane Jacobian, the state difference. Ring FALS, pre-processing and the
+    map kernels themselves are the main process's (it needs them at once)."""
+    from loglio2_ros.core import ieskf, preprocess, voxel_map
     from loglio2_ros.core.imu import process_noise, propagate, undistort
     from loglio2_ros.core.measurements import ImuSamples
     from loglio2_ros.core.uncertainty import point_covariance, world_covariance
-    from loglio2_ros.core.voxel_map import VoxelMap
 
-    _warm_plane_callees()
+    voxel_map.warm_up_callees()
     rng = np.random.default_rng(0)
     n = 64
     pts = np.c_[rng.uniform(0.1, 1.5, n), rng.uniform(0.1, 1.5, n), np.full(n, 0.3)] + [5.0, 0.0, 0.0]
@@ -48,7 +53,7 @@ def warm_back_half() -> None:
     normals = np.tile([0.0, 0.0, 1.0], (n, 1))
     eye = np.eye(3)
     cov = np.tile(np.eye(3) * 1e-4, (n, 1, 1))
-    VoxelMap().associate(pts, cov, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map will do
+    voxel_map.VoxelMap().associate(pts, cov, sensor_pos=np.zeros(3), with_plane_cov=False)  # an empty map will do
     world_covariance(pts, cov, eye, np.zeros(3), eye, np.zeros(3), 1e-4 * eye, 1e-4 * eye)
     t = np.linspace(0.0, 0.1, 21)
     imu = ImuSamples(t, np.zeros((21, 3)), np.tile([0.0, 0.0, 9.81], (21, 1)))
@@ -62,45 +67,80 @@ def warm_back_half() -> None:
     state.boxplus(state.boxminus(ieskf.State()))
 
 
-def _warm_plane_callees() -> None:
-    """The (not inlined) plane kernels that map insertion and refits call, with the argument types they get there
-    (rows of the map's structure-of-arrays: 1-D / 2-D C views, int64 counts, float64 thresholds), compiled and
-    cached through their own dispatchers: the LUFA step first (insertion needs it first), then the moments
-    recompute, the insertion-order sort and the split."""
-    from loglio2_ros.core import plane
+def _warm_pipeline(mode: str, rec) -> None:
+    """One offline pipeline run in `mode` on a short recording: every kernel of that mode, with its signatures."""
+    from loglio2_ros.core.config import Config
+    from loglio2_ros.replay import run_pipeline_on_recording
 
-    S = {name: np.zeros((2,) + shape) for name, shape in (("c", (3,)), ("A", (3, 3)), ("ev", (3,)), ("U", (3, 3)),
-                                                          ("C6", (6, 6)), ("eigvar", (3,)), ("mom", (plane.MOM_SIZE,)))}
-    pts = np.random.default_rng(1).normal(size=(8, 3)) * [1.0, 1.0, 0.01]
-    covs = np.tile(np.eye(3) * 1e-4, (8, 1, 1))
-    plane.plane_lufa_step_nb(np.int64(9), S["c"][0], S["A"][0], S["ev"][0], S["U"][0], S["C6"][0],
-                             S["eigvar"][0], pts[0], covs[0], 1e-3, 1e-3)
-    plane.plane_apply_rigorous_moments_nb(S["mom"][0], np.int64(8), S["c"][1], S["c"][0], S["A"][0], S["ev"][0],
-                                          S["U"][0], S["C6"][0], S["eigvar"][0], np.zeros(plane.MOM_WS))
-    # the map kernels' own heavy callees: the insertion-order sort and the split (on a throwaway map's root)
-    from loglio2_ros.core import voxel_map_kernels as K
-    from loglio2_ros.core.voxel_map import VoxelMap
+    cfg = Config.from_flat(rec.params)
+    cfg.odometry.mode = mode
+    run_pipeline_on_recording(rec, cfg)
 
-    K._merge_sort_by(np.arange(4, dtype=np.int64), np.arange(4, dtype=np.int64), 4)
-    vm = VoxelMap()
-    node = K._alloc_node(vm._S, vm._meta, vm._nodes["free_nodes"], np.int64(0), 0.8, 0.8, 0.8)
-    K._split(vm._S, vm._chunks, vm._meta, vm._nodes["free_nodes"], vm._free_chunks, vm._nodes["dirty"],
-             vm._nodes["removed"], vm._ip, vm._fp, vm.layer_point_size, node)
+
+def warm_all(progress: bool = True) -> float:
+    """Compile (or load) every kernel of a pipeline run in every odometry mode into numba's cache, then write the
+    marker. Returns the seconds it took. progress: a tqdm bar over the steps."""
+    from tqdm import tqdm
+
+    from loglio2_ros.core.config import MODES
+
+    t0 = time.perf_counter()
+    rec_box = []
+
+    def recording():
+        from loglio2_ros.sim import generate
+        rec_box.append(generate("street", seed=0, duration=1.6, lidar="hdl32", n_cols=256))
+
+    steps = [("simulator", recording), ("map and back-half kernels", warm_back_half)]
+    steps += [(f"pipeline, mode {m}", (lambda m=m: _warm_pipeline(m, rec_box[0]))) for m in MODES]
+    with tqdm(steps, desc="compiling kernels", unit="step", disable=not progress, file=sys.stderr) as bar:
+        for name, fn in bar:
+            bar.set_postfix_str(name)
+            fn()
+    mark_cache_warm()
+    return time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------------------------------- marker
+def cache_marker() -> Path:
+    """Marker file of a complete warm-up: in NUMBA_CACHE_DIR when set (numba.config.CACHE_DIR), else in the
+    package's __pycache__ (numba's default cache place for a writable install), else in ~/.cache/loglio2_ros. Its
+    name carries a digest of the package's sources (names, sizes, mtimes), the numba and the Python version."""
+    import numba
+    from numba.core import config
+
+    h = hashlib.sha1(f"{numba.__version__} {sys.version}".encode())
+    for f in sorted(_PKG.rglob("*.py")):
+        st = f.stat()
+        h.update(f"{f.relative_to(_PKG)} {st.st_size} {st.st_mtime_ns}".encode())
+    name = f"loglio2_ros-warm-{h.hexdigest()[:16]}"
+    if config.CACHE_DIR:
+        return Path(config.CACHE_DIR) / name
+    here = _PKG / "__pycache__"
+    if os.access(_PKG, os.W_OK) and (not here.exists() or os.access(here, os.W_OK)):
+        return here / name
+    return Path.home() / ".cache" / "loglio2_ros" / name
+
+
+def mark_cache_warm() -> None:
+    """Write the marker (a failure to write only means the next start warms up again)."""
+    try:
+        m = cache_marker()
+        m.parent.mkdir(parents=True, exist_ok=True)
+        m.write_text(f"{time.time():.0f}\n")
+    except OSError as e:
+        log.debug("warm-up marker not written: %s", e)
 
 
 def _cache_is_cold() -> bool:
-    """True unless numba's cache already holds one of the helper's heaviest kernels (the association): then the
-    cache is warm and the helper would only load."""
+    """True unless numba's JIT is disabled or a complete warm-up wrote its marker for these sources."""
     from numba.core.config import DISABLE_JIT
     if DISABLE_JIT:
         return False
-    try:
-        from loglio2_ros.core import voxel_map_kernels
-        return not os.path.exists(voxel_map_kernels.associate_kernel._cache._cache_file._index_path)
-    except Exception:  # numba internals moved: assume cold (the helper then just loads what is there)
-        return True
+    return not cache_marker().exists()
 
 
+# ---------------------------------------------------------------------------------------------------- helper
 def start_background_warmup():
     """Start the helper process, once per process; not when it was already started, when numba's JIT is
     disabled, when LOGLIO2_NO_BACKGROUND_JIT is set or when the cache is warm. Returns the Popen or None."""
@@ -135,7 +175,6 @@ def _stop(proc) -> None:
 def _exit_with_parent() -> None:
     """In the helper: leave as soon as the process that started it is gone (killed without its atexit)."""
     import threading
-    import time
 
     parent = os.getppid()
 
@@ -147,7 +186,15 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+def run_cli(args) -> int:
+    """`loglio2 warmup`: compile every kernel into numba's cache and print the time it took."""
+    seconds = warm_all(progress=not args.no_progress)
+    print(f"kernels compiled into numba's cache in {seconds:.1f} s")
+    return 0
+
+
 if __name__ == "__main__":
     if os.environ.get(_ENV_OFF) == "helper":
         _exit_with_parent()
     warm_back_half()
+    mark_cache_warm()

@@ -1,5 +1,6 @@
-"""Background JIT warm-up (issue 8): the helper process compiles the pipeline's back half into numba's cache with
-the pipeline's own signatures, so a fresh process finds those kernels there instead of compiling them."""
+"""JIT warm-up: `loglio2 warmup` compiles every kernel a pipeline run uses into numba's cache; the background helper
+compiles the pipeline's back half with the pipeline's own signatures, so a fresh process finds those kernels there
+instead of compiling them."""
 import json
 import os
 import subprocess
@@ -8,19 +9,33 @@ import sys
 from loglio2_ros import warmup
 
 BACK_HALF = {  # kernels the helper owns: none of them may compile again in the main process
-    "loglio2_ros.core.voxel_map_kernels.associate_kernel",
+    "loglio2_ros.core.voxel_map_association.associate_kernel",
     "loglio2_ros.core.uncertainty._world_cov_nb",
     "loglio2_ros.core.uncertainty._point_covariance_nb",
     "loglio2_ros.core.imu._propagate_nb",
     "loglio2_ros.core.imu._undistort_nb",
 }
-FRONT = {"loglio2_ros.core.voxel_map_kernels.insert_points", "loglio2_ros.core.ring_fals._fals_normals"}
+FRONT = {"loglio2_ros.core.voxel_map_update.insert_points", "loglio2_ros.core.ring_fals._fals_normals"}
 
 _PIPELINE = """
 import json
 from loglio2_ros.bench.pipeline import warmup_seconds
 print(json.dumps(warmup_seconds(per_kernel=True)[1]))
 """
+
+
+def test_warmup_command_compiles_every_kernel_a_pipeline_run_uses(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), LOGLIO2_NO_BACKGROUND_JIT="1")
+    r = subprocess.run([sys.executable, "-m", "loglio2_ros.cli", "warmup"], env=env, check=True, timeout=900,
+                       capture_output=True, text=True)
+    assert "compiling kernels" in r.stderr and "kernels compiled into numba's cache in" in r.stdout
+    check = _PIPELINE + "from loglio2_ros import warmup\nprint(warmup._cache_is_cold())\n"
+    r = subprocess.run([sys.executable, "-c", check], env=env, check=True, timeout=600, capture_output=True,
+                       text=True)
+    lines = r.stdout.strip().splitlines()
+    ours = {k for k in json.loads(lines[-2]) if k.startswith("loglio2_ros.")}
+    assert ours == set()  # nothing of ours left to compile: every kernel loads from the cache
+    assert lines[-1] == "False"  # and the marker says so: no helper is started
 
 
 def test_helper_compiles_the_back_half_with_the_pipelines_signatures(tmp_path):
