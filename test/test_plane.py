@@ -1,13 +1,15 @@
 """Plane statistics (paper §V): rigorous form against finite differences, Welford against numpy, LUFA against
-the rigorous form on simulated planes the benchmark does not use, the update policy and the batch kernel."""
+the rigorous form on simulated planes the benchmark does not use, the update policy, and the map running the same
+policy as IncrementalPlane."""
 import numpy as np
 import pytest
 
 from loglio2_ros.bench.lufa import relative_errors, simulate_scene
-from loglio2_ros.core.plane import (MOM_SIZE, MOM_WS, IncrementalPlane, plane_apply_rigorous_moments_nb,
-                                    plane_apply_rigorous_nb, plane_flip_normal_nb, plane_lufa_step_nb,
-                                    plane_moments_add_nb, plane_rigorous_nb,
-                                    plane_welford_nb, rigorous_plane_covariance)
+from loglio2_ros.core.plane import IncrementalPlane, rigorous_plane_covariance
+from loglio2_ros.core.plane_lufa import plane_lufa_step_nb
+from loglio2_ros.core.plane_rigorous import (MOM_SIZE, MOM_WS, plane_apply_rigorous_moments_nb, plane_apply_rigorous_nb,
+                                             plane_flip_normal_nb, plane_moments_add_nb, plane_rigorous_nb,
+                                             plane_welford_nb)
 
 
 def _patch(rng, n, extent=(3.0, 1.5), noise=0.03):

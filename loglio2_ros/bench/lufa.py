@@ -14,8 +14,10 @@ import numpy as np
 from numba import njit
 
 from ..core import so3
-from ..core.plane import (MOM_SIZE, MOM_WS, IncrementalPlane, plane_apply_rigorous_moments_nb, plane_lufa_step_nb,
-                          plane_moments_add_nb, plane_rigorous_nb)
+from ..core.plane import IncrementalPlane
+from ..core.plane_lufa import plane_lufa_step_nb
+from ..core.plane_rigorous import (MOM_SIZE, MOM_WS, plane_apply_rigorous_moments_nb, plane_moments_add_nb,
+                                   plane_rigorous_nb)
 from ..core.uncertainty import point_covariance, world_covariance
 
 log = logging.getLogger(__name__)

@@ -20,7 +20,9 @@ from numba.typed import Dict
 from loglio2_ros.core import voxel_map_storage as St
 from loglio2_ros.core.voxel_map_association import associate_kernel
 from loglio2_ros.core.voxel_map_export import export_kernel, stats_kernel
-from loglio2_ros.core.plane import MOM_WS, plane_lufa_step_nb, plane_recompute_nb
+from loglio2_ros.core.plane import plane_recompute_nb
+from loglio2_ros.core.plane_lufa import plane_lufa_step_nb
+from loglio2_ros.core.plane_rigorous import MOM_WS
 from loglio2_ros.core.voxel_map_update import _merge_sort_by, insert_points, prepare_batch, process_dirty, split_node
 
 log = logging.getLogger(__name__)

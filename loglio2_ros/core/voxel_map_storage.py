@@ -22,7 +22,8 @@ import collections
 import numpy as np
 from numba import njit
 
-from loglio2_ros.core.plane import new_plane_states, plane_moments_add_nb
+from loglio2_ros.core.plane import new_plane_states
+from loglio2_ros.core.plane_rigorous import plane_moments_add_nb
 
 CHUNK = 16
 

@@ -9,8 +9,9 @@ voxel, then its planarity decision, split or freeze).
 import numpy as np
 from numba import njit
 
-from loglio2_ros.core.plane import (MOM_WS, POLICY_CTN, POLICY_LUFA, POLICY_WAIT, moments_reliable,
-                                    plane_flip_normal_nb, plane_lufa_step_nb, plane_policy_nb, plane_recompute_nb)
+from loglio2_ros.core.plane import POLICY_CTN, POLICY_LUFA, POLICY_WAIT, plane_policy_nb, plane_recompute_nb
+from loglio2_ros.core.plane_lufa import plane_lufa_step_nb
+from loglio2_ros.core.plane_rigorous import MOM_WS, moments_reliable, plane_flip_normal_nb
 from loglio2_ros.core.voxel_map_storage import (CHUNK, F_ALIVE, F_CHANGED, F_DIRTY, F_FITTED, F_FROZEN, I_MAX_LAYER,
                                                 I_MODE, I_N_CTN, I_N_MAX, I_N_MIN, I_REFIT, LEAF, M_ABSORBED,
                                                 M_CHUNK_FREE, M_CHUNK_HWM, M_CTN_FORCED, M_DIRTY_N, M_DIRTY_POS,
