@@ -46,7 +46,7 @@
       compute_normal: true
       check_normal: true
     odometry:
-      mode: loglio2
+      mode: log2i
       undistort: true
       init_time: 0.0
       init_imu_samples: 20

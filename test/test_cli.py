@@ -244,7 +244,7 @@ def test_replay_summary_json_fields(replayed):
         assert isinstance(st["mean"], float) and isinstance(st["p95"], float) and 0 <= st["mean"] <= st["p95"] * 1.5
     assert s["timing_ms"]["total"]["mean"] >= s["timing_ms"]["ieskf"]["mean"]
     assert isinstance(s["counters"], dict) and isinstance(s["map"], dict) and s["map"]
-    assert s["mode"] == "loglio2"
+    assert s["mode"] == "log2i"  # the default mode
     assert isinstance(s["ate_rmse_m"], float) and 0 < s["ate_rmse_m"] < 0.1
 
 

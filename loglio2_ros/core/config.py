@@ -205,8 +205,9 @@ class Normal:
 
 @dataclass
 class Odometry:
-    mode: str = field(default="loglio2", metadata=_meta(
-        "loglio2 (full model + LUFA) | log2i (full model, rigorous planes) | pvlio (range + bearing, rigorous)",
+    mode: str = field(default="log2i", metadata=_meta(
+        "log2i (full point model, rigorous plane covariance recomputed exactly in O(1) from moments; the cheapest "
+        "exact mode) | loglio2 (full model + the paper's LUFA, the ablation) | pvlio (range + bearing, rigorous)",
         _choice(MODES)))
     undistort: bool = field(default=True, metadata=_meta("motion-compensate each sweep with the IMU"))
     init_time: float = field(default=0.0, metadata=_meta(
