@@ -1,10 +1,10 @@
 """Adaptive voxel map with plane uncertainty (paper §VI-B association, §VI-C map update with LUFA).
 
 Hash of root voxels (floor keys in metres) with an octree below each root (VoxelMap / PV-LIO),
-plane statistics per voxel from the kernels of ``core/plane.py``: rigorous (eqs. (11), (13), evaluated in O(1)
-from moments the voxel accumulates, so a refit never reads the stored points) below
-``n_min``, after ``n_ctn`` consecutive LUFA steps, when the increment test fails and at ``n_max``;
-LUFA (eqs. (12), (15)-(20)) once per added point otherwise. Association returns, per point, the
+plane statistics per voxel by the §VI-C policy of ``core/plane.py`` (the one `plane.IncrementalPlane` runs):
+rigorous (eqs. (11), (13), evaluated in O(1) from moments the voxel accumulates, so a refit never reads the stored
+points) below ``n_min``, after ``n_ctn`` consecutive LUFA steps, when the increment test fails and at ``n_max``;
+LUFA (eqs. (12), (15)-(20)) once per added point otherwise (mode "lufa"); mode "rigorous" refits instead. Association returns, per point, the
 best plane by likelihood with the residual of eq. (22) and its variance.
 All per-point / per-voxel work runs in numba kernels on the named storage of ``voxel_map_storage``: insertion and
 the update policy in ``voxel_map_update``, association in ``voxel_map_association``, read-out in
