@@ -33,6 +33,9 @@ def _mmt(X, Y, out):
 @njit(cache=True, nogil=True)
 def _lufa_step(k, center, A, evals, evecs, cov6, eigvar, p, cov_p, lambda_threshold, normal_threshold,
                full_rotation, increment_terms, rot_max):
+    """`plane_lufa_step_nb` with its switches (full_rotation: the signed in-plane block of eq. (15)'s rotation;
+    increment_terms: eq. (14)'s second term for the old points). Kept as one kernel (about 130 lines): the step's
+    temporaries live in one scratch allocation and its stages share them."""
     kf = float(k)
     ws = np.empty((18, 3, 3))  # the step's only allocation: every 3x3 / 3-vector temporary, eigen scratch
     U0, U1, R, Jn, Q, X1, X2, Snn, Snq, Sqq, T, W = (ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7],

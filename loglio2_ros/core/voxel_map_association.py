@@ -116,7 +116,8 @@ def associate_kernel(M, D, points, covs, use_sensor, sensor,
 
     The hash lookups run serially; the subtree searches run in parallel over blocks of points, each
     block with its own scratch buffers (every point writes only its own outputs: bit-identical to
-    the serial form).
+    the serial form). Kept as one kernel (about 130 lines): the four phases share the per-point arrays, and
+    numba's parallel loops are scheduled per kernel.
     """
     n_child = M.nodes.child
     n_state = M.nodes.state
