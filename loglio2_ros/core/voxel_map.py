@@ -316,4 +316,4 @@ def warm_up_callees() -> None:
     pl.count[0] = 8
     plane_recompute_nb(pl, np.int64(0), M.nodes.vcenter, np.zeros(MOM_WS))
     _merge_sort_by(np.arange(4, dtype=np.int64), np.arange(4, dtype=np.int64), np.int64(4))
-    split_node(M, St.alloc_node(M, np.int64(0), 0.8, 0.8, 0.8))
+    split_node(M, St.alloc_node(M.nodes, M.planes, M.meta, np.int64(0), 0.8, 0.8, 0.8))

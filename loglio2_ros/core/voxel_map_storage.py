@@ -172,11 +172,10 @@ def unpack_key(key):
 # nodes and point chunks
 
 @njit(cache=True, nogil=True)
-def alloc_node(M, layer, cx, cy, cz):
-    """A fresh alive LEAF node of the given layer and voxel centre (from the free stack, else the high-water mark)."""
-    nd = M.nodes
-    pl = M.planes
-    meta = M.meta
+def alloc_node(nd, pl, meta, layer, cx, cy, cz):
+    """A fresh alive LEAF node of the given layer and voxel centre (from the free stack, else the high-water mark).
+    The store's parts are passed apart here and below (nodes, planes, pool, meta): a call passes every array of the
+    structs it takes."""
     if meta[M_NODE_FREE] > 0:
         meta[M_NODE_FREE] -= 1
         i = nd.free[meta[M_NODE_FREE]]
@@ -214,11 +213,8 @@ def alloc_node(M, layer, cx, cy, cz):
 
 
 @njit(cache=True, nogil=True)
-def release_points(M, node):
+def release_points(nd, pool, meta, node):
     """Give a node's point chunks back to the pool."""
-    nd = M.nodes
-    pool = M.pool
-    meta = M.meta
     c = nd.head[node]
     while c >= 0:
         nxt = pool.next[c]
@@ -278,12 +274,11 @@ def mark_dirty(flags, dirty, meta, node):
 
 
 @njit(cache=True, nogil=True)
-def remove_plane_event(M, node):
+def remove_plane_event(nd, meta, node):
     """Record that an exported plane disappeared (split, no longer planar, or pruned)."""
-    nd = M.nodes
     if nd.flags[node, F_EXPORTED] == 1:
-        nd.removed[M.meta[M_REMOVED_N]] = nd.uid[node]
-        M.meta[M_REMOVED_N] += 1
+        nd.removed[meta[M_REMOVED_N]] = nd.uid[node]
+        meta[M_REMOVED_N] += 1
         nd.flags[node, F_EXPORTED] = 0
 
 
@@ -323,8 +318,8 @@ def prune_kernel(M, D, px, py, pz, radius):
                     if ch >= 0:
                         stack[top] = ch
                         top += 1
-            remove_plane_event(M, n)
-            release_points(M, n)
+            remove_plane_event(nd, meta, n)
+            release_points(nd, M.pool, meta, n)
             nd.flags[n, F_ALIVE] = 0
             nd.free[meta[M_NODE_FREE]] = n
             meta[M_NODE_FREE] += 1

@@ -193,7 +193,7 @@ def insert_points(M, D, points, covs, views, order, start, node_margin, chunk_ma
         elif key in D:
             node = D[key]
         else:
-            node = alloc_node(M, np.int64(0), (kx + 0.5) * vs, (ky + 0.5) * vs, (kz + 0.5) * vs)
+            node = alloc_node(nd, pl, meta, np.int64(0), (kx + 0.5) * vs, (ky + 0.5) * vs, (kz + 0.5) * vs)
             key_of[node] = key
             D[key] = node
             meta[M_NEW_ROOTS] += 1
@@ -211,7 +211,7 @@ def insert_points(M, D, points, covs, views, order, start, node_margin, chunk_ma
             if ch < 0:
                 lay = layer[node] + 1
                 q = vs / (2.0 ** lay) / 2.0   # half the child edge = parent quarter length
-                ch = alloc_node(M, lay,
+                ch = alloc_node(nd, pl, meta, lay,
                                 vcenter[node, 0] + (q if ci & 4 else -q),
                                 vcenter[node, 1] + (q if ci & 2 else -q),
                                 vcenter[node, 2] + (q if ci & 1 else -q))
@@ -275,7 +275,7 @@ def split_node(M, node):
     n_max = M.ip[I_N_MAX]
     lay = nd.layer[node] + 1
     q = vs / (2.0 ** lay) / 2.0
-    remove_plane_event(M, node)
+    remove_plane_event(nd, meta, node)
     nd.state[node] = SPLIT
     n = stored[node]
     c = head[node]
@@ -294,7 +294,7 @@ def split_node(M, node):
                 ci += 1
             ch = child[node, ci]
             if ch < 0:
-                ch = alloc_node(M, lay,
+                ch = alloc_node(nd, pl, meta, lay,
                                 vcenter[node, 0] + (q if ci & 4 else -q),
                                 vcenter[node, 1] + (q if ci & 2 else -q),
                                 vcenter[node, 2] + (q if ci & 1 else -q))
@@ -305,7 +305,7 @@ def split_node(M, node):
                          c_pts, c_cov, c_views, slot)
             j += 1
         c = c_next[c]
-    release_points(M, node)
+    release_points(nd, pool, meta, node)
     meta[M_SPLITS] += 1
     for ci in range(8):
         ch = child[node, ci]
@@ -375,11 +375,11 @@ def process_dirty(M, node_margin, chunk_margin):
             continue
         else:
             if state[node] == PLANE:
-                remove_plane_event(M, node)
+                remove_plane_event(nd, meta, node)
             state[node] = LEAF
         if count[node] >= n_max:
             flags[node, F_FROZEN] = 1       # n_max: fixed after a last rigorous update
-            release_points(M, node)
+            release_points(nd, M.pool, meta, node)
     meta[M_DIRTY_POS] = 0
     meta[M_DIRTY_N] = 0
     meta[M_FIT_POS] = 0
