@@ -40,7 +40,7 @@ setup(
     extras_require={
         "ros": ROS_WHEELS,
         "test": ["pytest>=7", "pytest-timeout>=2.1", "wheel"],  # wheel: the pip-layout test builds offline
-        "bench": ["kiss-icp", "rko-lio", "genz-lio", "evo"],
+        "bench": ["kiss-icp", "rko-lio", "genz-lio", "evalio", "se3-lio", "evo"],  # evalio: DLIO, LIO-SAM
     },
     zip_safe=True,
     maintainer="loglio2_ros developers",

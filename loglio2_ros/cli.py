@@ -19,12 +19,16 @@ EXAMPLES = """examples:
   loglio2 eval out/street/groundtruth.tum est.tum
   loglio2 bench lufa --plot lufa.png             the paper's LUFA simulation (Fig. 5, 6)
   loglio2 bench pipeline --json pipeline.json    per-stage timing
-  loglio2 bench peers                            KISS-ICP, RKO-LIO, GenZ-LIO side by side (pip install '.[bench]')
+  loglio2 bench peers                            DLIO, LIO-SAM, SE3-LIO, GenZ-LIO, RKO-LIO, KISS-ICP side by side
+                                                 (pip install '.[bench]')
+  loglio2 bench accuracy --parts matrix          scene x variation robustness matrix, ours and the peers
 """
+
+from loglio2_ros.core.config import MODES
 
 SCENES = ("street", "indoor", "campus", "tunnel")
 LIDARS = ("hdl32", "vlp16", "os1-64")
-MODES = ("loglio2", "log2i", "pvlio")
+PEERS = "dlio, lio-sam, se3-lio, genz-lio, rko-lio, kiss-icp"
 
 
 def _add_sim_args(p: argparse.ArgumentParser, duration: float) -> None:
@@ -91,20 +95,38 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--params")
     b.add_argument("--duration", type=float, default=60.0)
     b.add_argument("--quick", action="store_true", help="shorter runs (smoke test)")
-    b = bsub.add_parser("peers", help="ours vs KISS-ICP, RKO-LIO, GenZ-LIO on the same recordings")
+    b = bsub.add_parser("peers", help="ours vs DLIO, LIO-SAM, SE3-LIO, GenZ-LIO, RKO-LIO, KISS-ICP")
     b.add_argument("--json")
-    b.add_argument("--scenes", default="street,tunnel")
-    b.add_argument("--duration", type=float, default=30.0)
-    b.add_argument("--lidar", choices=LIDARS, default="hdl32")
+    b.add_argument("--runs", help="comma list of scene/lidar (default: every built-in recording)")
+    b.add_argument("--duration", type=float, default=20.0)
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--peers", help="comma list of kiss-icp,rko-lio,genz-lio (default all; 'none' for ours only)")
+    b.add_argument("--peers", help=f"comma list of {PEERS} (default all; 'none' for ours only)")
     b.add_argument("--modes", help="our modes, comma list (default loglio2)")
-    b = bsub.add_parser("accuracy", help="our ATE per scene / LiDAR / mode against the issue targets")
+    b = bsub.add_parser("accuracy", help="our ATE per recording / mode, and the robustness matrix with the peers")
     b.add_argument("--json")
-    b.add_argument("--duration", type=float, default=60.0)
+    b.add_argument("--parts", default="modes,matrix", help="modes and/or matrix (default %(default)s)")
+    b.add_argument("--duration", type=float, default=20.0,
+                   help="seconds per recording (default %(default)s; the per-recording targets are for 60 s)")
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--runs", help="comma list of scene/lidar (default: all scenes on hdl32, street on vlp16, os1-64)")
-    b.add_argument("--modes", help="comma list (default loglio2,log2i,pvlio)")
+    b.add_argument("--runs", help="part modes: comma list of scene/lidar (default: every built-in recording)")
+    b.add_argument("--modes", help="comma list (default loglio2,log2i,pvlio; the matrix runs the first)")
+    b.add_argument("--scenes", help="part matrix: comma list (default street,indoor,campus,tunnel)")
+    b.add_argument("--variations", help="part matrix: comma list of variation names (default all)")
+    b.add_argument("--peers", help=f"part matrix: comma list of {PEERS} (default all; 'none')")
+    b = bsub.add_parser("map", help="voxel map update / association ms per scan, LUFA vs rigorous")
+    b.add_argument("--scans", type=int, default=100)
+    b.add_argument("--leaf", type=float, default=0.4, help="downsampling leaf (m)")
+    b.add_argument("--assoc-calls", dest="assoc_calls", type=int, default=4,
+                   help="associations per scan (iEKF iterations)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json")
+    b = bsub.add_parser("node-latency", help="ROS 2 node latency against the offline per-scan time")
+    b.add_argument("--bag")
+    b.add_argument("--params")
+    b.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default %(default)s)")
+    b.add_argument("--n-cols", dest="n_cols", type=int, default=None, help="simulated LiDAR columns")
+    b.add_argument("--domain-id", dest="domain_id", type=int, default=None)
+    b.add_argument("--json")
     b = bsub.add_parser("longrun", help="RSS and per-scan time in 1-minute buckets over a long run")
     b.add_argument("--json")
     b.add_argument("--duration", type=float, default=600.0)
@@ -142,9 +164,10 @@ def _dispatch(args, parser) -> int:
 
     from loglio2_ros.io.bags import BagError
     from loglio2_ros.io.trajectory import TrajectoryError
+    from loglio2_ros.bench import BenchError
     from loglio2_ros.ros.replay import ReplayError  # rclpy is imported only when a node replay starts
 
-    expected = (ConfigError, BagError, TrajectoryError, ReplayError)
+    expected = (ConfigError, BagError, TrajectoryError, ReplayError, BenchError)
     try:
         if args.command == "demo":
             from loglio2_ros.replay import run_demo
@@ -171,7 +194,7 @@ def _dispatch(args, parser) -> int:
                 parser.parse_args(["bench", "--help"])
                 return 2
             import importlib
-            mod = importlib.import_module(f"loglio2_ros.bench.{args.bench}")
+            mod = importlib.import_module(f"loglio2_ros.bench.{args.bench.replace('-', '_')}")
             return mod.run_cli(args)
     except expected as e:
         raise UserError(str(e)) from None

@@ -10,7 +10,7 @@ import resource
 import time
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -174,32 +174,53 @@ def run_pipeline_on_bag(bag: str, cfg: Config, progress: bool = True):
     return pipeline, results, wall, duration
 
 
-def run_pipeline_on_recording(rec, cfg: Config, on_result=None):
-    """Feed an in-memory `sim.Recording` (or anything with .scans and .imu) in arrival order.
+def scan_end(scan) -> float:
+    """Sweep end on the recording clock: stamp + last per-point offset (the stamp without a time field)."""
+    if scan.time is not None and len(scan.time):
+        return float(scan.stamp + np.nanmax(scan.time))
+    return float(scan.stamp)
 
-    A scan arrives when its sweep ends (stamp + last point time), an IMU sample at its stamp, as from a driver.
+
+def arrival_order(rec) -> Iterator[Tuple[str, int]]:
+    """('imu', j) / ('scan', k) events of an in-memory recording as a driver delivers them: a scan when its
+    sweep ends (`scan_end`), after every IMU sample stamped at or before that instant."""
+    imu_t = rec.imu.t
+    upto = np.searchsorted(imu_t, np.array([scan_end(s) for s in rec.scans]), side="right")
+    j = 0
+    for k, u in enumerate(upto):
+        while j < u:
+            yield "imu", j
+            j += 1
+        yield "scan", k
+    while j < len(imu_t):
+        yield "imu", j
+        j += 1
+
+
+def run_pipeline_on_recording(rec, cfg: Config, on_result=None):
+    """Feed an in-memory `sim.Recording` (or anything with .scans and .imu) in `arrival_order`.
+
     Returns (pipeline, results, wall_s).
     """
     pipeline = Pipeline(cfg)
     results: List[ScanResult] = []
     imu = rec.imu
-    scan_arrival = np.array([s.stamp + (float(np.nanmax(s.time)) if s.time is not None and len(s.time) else 0.0)
-                             for s in rec.scans])
-    imu_idx = np.searchsorted(imu.t, scan_arrival, side="right")
+    last_scan = len(rec.scans) - 1
+    scans_in = 0
     t0 = time.perf_counter()
-    k = 0
-    for scan, upto in zip(rec.scans, imu_idx):
-        for j in range(k, upto):
-            pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
-        k = max(k, upto)
-        new = pipeline.poll() + pipeline.add_scan(scan)
+    for kind, i in arrival_order(rec):
+        if kind == "imu":
+            pipeline.add_imu(imu.t[i], imu.gyro[i], imu.acc[i])
+            if scans_in <= last_scan:   # between scans the results are collected when the next scan arrives
+                continue
+            new = pipeline.poll()
+        else:
+            scans_in += 1
+            new = pipeline.poll() + pipeline.add_scan(rec.scans[i])
         if on_result is not None:
             for r in new:
                 on_result(r)
         results.extend(new)
-    for j in range(k, len(imu)):
-        pipeline.add_imu(imu.t[j], imu.gyro[j], imu.acc[j])
-        results.extend(pipeline.poll())
     results.extend(pipeline.flush())
     return pipeline, results, time.perf_counter() - t0
 

@@ -1,4 +1,5 @@
-"""The peers harness (`loglio2 bench peers`): event order, frame conversion, scoring, our side, each peer.
+"""The peers harness (`loglio2 bench peers`) and the accuracy matrix: event order, frame conversion, scoring,
+our side (default config + sensor keys), each peer, crash isolation, the matrix and its ratios.
 
 A peer that is not installed is skipped with the reason (pip install '.[bench]'); everything else runs
 on a tiny simulated street (3 s, 900 columns) so the file stays fast.
@@ -109,8 +110,18 @@ def test_our_side_of_the_harness(tiny):
     from loglio2_ros.replay import ate_of, run_pipeline_on_recording
     from loglio2_ros.core.config import Config
 
-    _, results, _ = run_pipeline_on_recording(tiny, Config.from_flat(tiny.params))
+    # honest defaults: the default Config with the recording's sensor keys, none of its noise keys
+    flat = P.sensor_params(tiny.params)
+    assert set(flat) == set(P.SENSOR_KEYS) and not any(k.startswith("noise_model.") for k in flat)
+    assert "noise_model.ranging_cov" in tiny.params
+    _, results, _ = run_pipeline_on_recording(tiny, Config.from_flat(flat))
     assert row["ate_rmse_m"] == pytest.approx(ate_of(results, tiny.gt)["ate_rmse_m"], rel=1e-6)
+
+
+# ATE RMSE bound per peer on `tiny`, about 2x what each measures there (DLIO calibrates its IMU for 3 s
+# and `tiny` rests for 1 s, so its start dominates; a wrong frame or time base shows up as metres)
+TINY_ATE_BOUND_M = {"dlio": 0.9, "lio-sam": 0.36, "se3-lio": 0.01, "genz-lio": 0.37, "rko-lio": 0.23,
+                    "kiss-icp": 0.54}
 
 
 @pytest.mark.parametrize("peer", P.PEERS)
@@ -119,18 +130,57 @@ def test_peer_plumbing(tiny, peer):
     if not ok:
         print(f"skipping {peer}: {why}")
         pytest.skip(why)
-    run = P.RUNNERS[peer](tiny)
+    run = P.run_peer(peer, tiny)
     row = P.score(run, tiny.gt)
     n = len(tiny.scans)
-    assert run.skipped_reason is None and run.errors == 0 and run.nonfinite == 0
+    assert run.skipped_reason is None and run.errors == 0 and run.nonfinite == 0, row
     assert row["poses"] >= 0.8 * n, row
+    # every pose is stamped inside a sweep of the sim clock (epoch shift undone, no off-by-a-scan)
+    starts = np.array([s.stamp for s in tiny.scans])
     ends = np.array([P.scan_end(s) for s in tiny.scans])
-    # every pose is stamped at a sweep end of the sim clock (epoch shift undone, no off-by-a-scan)
-    assert np.abs(run.t[:, None] - ends[None, :]).min(axis=1).max() < 1e-5
-    # a wrong frame, time base or extrinsic shows up as metres here; these 3 s are easy for all of them
-    assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.5, row
+    k = np.searchsorted(starts, run.t + 1e-6, side="right") - 1
+    assert np.all(k >= 0) and np.all(run.t <= ends[k] + 1e-5), (run.t, starts)
+    print(f"{peer}: ATE {row['ate_rmse_m']:.4f} m, {row['poses']} poses")
+    assert row["ate_rmse_m"] is not None and np.isfinite(row["ate_rmse_m"])
+    assert row["ate_rmse_m"] < TINY_ATE_BOUND_M[peer], row
     assert row["ms_per_scan"]["mean"] > 0
     assert row["config"].get("source")
+
+
+def test_a_crashing_peer_becomes_a_failed_row(tiny, monkeypatch):
+    import os
+    import signal
+
+    ok, why = P.peer_status("kiss-icp")
+    if not ok:
+        pytest.skip(why)
+
+    def crash(rec):
+        os.kill(os.getpid(), signal.SIGSEGV)   # as a native segfault inside a peer
+
+    monkeypatch.setitem(P.RUNNERS, "kiss-icp", crash)
+    run = P.run_peer("kiss-icp", tiny)
+    row = P.score(run, tiny.gt)
+    assert run.errors == 1 and "crashed (signal 11)" in run.skipped_reason
+    assert row["ate_rmse_m"] is None and row["failures"] == 1
+
+
+def test_organised_cloud_for_evalio(tiny):
+    scan = tiny.scans[5]
+    sensor = P._sensor(tiny)
+    a = P._organised_cloud(scan, sensor)
+    rows, cols = sensor["rows"], sensor["cols"]
+    assert a.shape == (rows * cols,) and (rows, cols) == (32, 900)
+    xyz = np.stack([a["x"], a["y"], a["z"]], 1).astype(float)
+    hit = np.abs(xyz).sum(1) > 0
+    ok = np.isfinite(scan.points).all(1)
+    assert hit.sum() == ok.sum()                      # one cell per return, none lost or doubled
+    # cell (ring r, column c) holds the return of ring r fired at c / cols of the sweep, time in ns
+    r, c = np.divmod(np.flatnonzero(hit), cols)
+    np.testing.assert_array_equal(a["ring"][hit], r)
+    np.testing.assert_allclose(a["t"][hit] * 1e-9, c / cols / sensor["rate"], atol=1e-6)
+    order = np.lexsort((np.round(scan.time[ok] * sensor["rate"] * cols), scan.ring[ok]))
+    np.testing.assert_allclose(xyz[hit], scan.points[ok][order], atol=1e-5)
 
 
 def test_unknown_peer_is_refused(tiny):
@@ -138,11 +188,14 @@ def test_unknown_peer_is_refused(tiny):
         P.peer_status("loam")
     with pytest.raises(ValueError, match="unknown peer"):
         P.compare_on(tiny, peers=["loam"], ours_modes=())
+    with pytest.raises(ValueError, match="unknown peer"):
+        P.parse_peers("dlio,loam")
+    assert P.parse_peers("none") == [] and P.parse_peers(None) == list(P.PEERS)
 
 
 def test_cli_writes_table_and_json_with_ours_only(tmp_path, capsys):
     out = tmp_path / "peers.json"
-    args = types.SimpleNamespace(json=str(out), scenes="street", duration=2.0, peers="none", seed=0)
+    args = types.SimpleNamespace(json=str(out), runs="street", duration=2.0, peers="none", seed=0)
     assert P.run_cli(args) == 0
     rep = json.loads(out.read_text())
     (key, recd), = rep["recordings"].items()
@@ -184,3 +237,44 @@ def test_missing_peer_row_and_units():
     np.testing.assert_allclose(P._acc_mps2(rec), [[0.0, 0.0, 9.80665]])
     rec.meta = {"imu_in_g": False}
     np.testing.assert_allclose(P._acc_mps2(rec), [[0.0, 0.0, 1.0]])
+
+
+def test_matrix_runs_what_the_sim_supports_and_names_what_it_does_not(tiny, capsys):
+    from loglio2_ros.sim import generate
+
+    def small(scene, seed, duration, lidar="hdl32", **kw):
+        return generate(scene, seed=seed, duration=duration, lidar=lidar, n_cols=900, t_rest=1.0, **kw)
+
+    variations = {"defaults": {}, "warp": {"warp_drive": 1.0}, "alien head": {"lidar": "xyz-999"}}
+    assert A.supported({}, small) is None
+    assert "generate(warp_drive=)" in A.supported({"warp_drive": 1.0}, generate)
+    assert "xyz-999" in A.supported({"lidar": "xyz-999"}, small)
+    m = A.run_matrix(["street"], variations, duration=3.0, seed=0, peers=[], generate=small)
+    cells = m["street"]
+    assert "generate(warp_drive=)" in cells["warp"]["unsupported"] and "rows" not in cells["warp"]
+    assert "xyz-999" in cells["alien head"]["unsupported"]
+    ours = cells["defaults"]["rows"][0]
+    assert ours["system"] == "loglio2_ros (loglio2)" and ours["ate_rmse_m"] < 0.05
+    assert "UNSUPPORTED" in capsys.readouterr().out
+    text = A.format_matrix(m, A.matrix_ratios(m))
+    assert "street / warp" in text and "UNSUPPORTED" in text
+    # every variation of the matrix is a set of generate() keywords of the agreed simulator API
+    api = {"lidar", "t_rest", "initial_speed", "drop_fields", "deskewed", "lidar_noise_scale", "imu_noise_scale",
+           "time_offset"}
+    assert set().union(*[set(kw) for kw in A.VARIATIONS.values()]) <= api
+
+
+def test_matrix_ratios_closed_form():
+    def row(system, ate, reason=None, errors=0):
+        return {"system": system, "ate_rmse_m": ate, "skipped_reason": reason, "errors": errors}
+
+    m = {"street": {"defaults": {"rows": [row("ours", 0.01), row("DLIO", 0.02), row("SE3-LIO", 0.005),
+                                          row("RKO-LIO", None, "rko-lio is not installed")]},
+                    "no time": {"rows": [row("ours", 0.02), row("DLIO", 0.08), row("SE3-LIO", None, "crashed", 1)]},
+                    "warp": {"unsupported": "no"}}}
+    r = A.matrix_ratios(m)
+    assert r["DLIO"]["ratios"] == {"street/defaults": pytest.approx(2.0), "street/no time": pytest.approx(4.0)}
+    assert r["DLIO"]["median_ratio"] == pytest.approx(3.0) and r["DLIO"]["peer_better"] == []
+    assert r["SE3-LIO"]["median_ratio"] == pytest.approx(0.5) and r["SE3-LIO"]["no_score"] == ["street/no time"]
+    assert r["SE3-LIO"]["peer_better"] == ["street/defaults"]
+    assert "RKO-LIO" not in r                     # not installed: no row, no ratio

@@ -1,14 +1,20 @@
-"""Our ATE per scene / LiDAR / mode against the targets of issue 5 and the paper's ablation ordering (§VII-C).
+"""`loglio2 bench accuracy`: our ATE per recording and mode, and the robustness-of-accuracy matrix.
 
-Recordings from `loglio2_ros.sim.generate` (street, indoor, campus, tunnel on hdl32; street on vlp16 and
-os1-64), each run through the pipeline in the three modes of the paper's ablation — `loglio2` (full point
-model + LUFA), `log2i` (full model, rigorous plane covariance), `pvlio` (range + bearing only) — with the
-recording's own params (`loglio2 sim` writes the same YAML). Scored with `io.trajectory.evaluate` (ATE RMSE
-after SE(3) alignment, body frame). Prints a table and writes JSON; the run is
-`python -m loglio2_ros.bench.accuracy [--json F] [--duration 60] [--runs street/hdl32,...] [--modes ...]`.
+Part `modes`: the built-in recordings (`bench.peers.RUNS`: every scene on hdl32, the street on vlp16 and
+os1-64), each run in the three modes of the paper's ablation (§VII-C) — `loglio2` (full point model +
+LUFA), `log2i` (full model, rigorous plane covariance), `pvlio` (range + bearing only) — against the
+per-recording ATE targets, and the paper's ordering (averaged over the recordings, `loglio2` and `log2i`
+at least as accurate as `pvlio`).
 
-The paper's ordering is checked as issue 5 states it: averaged over the recordings, `loglio2` and `log2i`
-at least as accurate as `pvlio`.
+Part `matrix`: scene x variation (`VARIATIONS`: name -> `sim.generate` keyword arguments: nominal,
+generator noise 0.5x / 2x what a configuration assumes, a moving start, no time field, no ring field, an
+already-deskewed 64-beam head, a LiDAR-IMU clock offset), with our ATE and every installed peer's on the
+same recording, and each peer's ATE as a ratio to ours. A variation the installed simulator does not
+implement is listed as unsupported with the missing keyword, never dropped.
+
+Every run uses the default configuration plus the recording's sensor keys (`bench.peers.SENSOR_KEYS`),
+never the generator's noise. Scored with `io.trajectory.evaluate` (ATE RMSE after SE(3) alignment, body
+frame). Prints tables and writes JSON.
 """
 from __future__ import annotations
 
@@ -22,31 +28,144 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from loglio2_ros.bench import BenchError
+from loglio2_ros.bench.peers import DIVERGED_M, RUNS, machine_info, parse_peers, parse_runs, peers_report
+from loglio2_ros.core.config import MODES
+
 log = logging.getLogger(__name__)
 
-MODES = ("loglio2", "log2i", "pvlio")
-RUNS: Tuple[Tuple[str, str], ...] = (("street", "hdl32"), ("indoor", "hdl32"), ("campus", "hdl32"),
-                                     ("tunnel", "hdl32"), ("street", "vlp16"), ("street", "os1-64"))
-# issue 5 targets (60 s recordings): ATE RMSE bound in m; the tunnel is judged on divergence instead
+# ATE RMSE bounds per recording (m, for 60 s); the tunnel is judged on divergence instead
 TARGETS_M: Dict[str, float] = {"street/hdl32": 0.15, "indoor/hdl32": 0.05, "campus/hdl32": 0.20,
                                "street/vlp16": 0.25, "street/os1-64": 0.15}
-TUNNEL_MAX_M = 2.0
+TUNNEL_MAX_M = DIVERGED_M
 
-__all__ = ["MODES", "RUNS", "TARGETS_M", "evaluate_recording", "check_targets", "check_ordering",
-           "format_table", "run_cli", "main"]
+# the robustness-of-accuracy matrix: variation name -> `sim.generate` keyword arguments (over the defaults)
+VARIATIONS: Dict[str, dict] = {
+    "defaults": {},
+    "noise 0.5x": {"lidar_noise_scale": 0.5, "imu_noise_scale": 0.5},
+    "noise 2x": {"lidar_noise_scale": 2.0, "imu_noise_scale": 2.0},
+    "moving start": {"t_rest": 0.0, "initial_speed": 8.0},
+    "no time": {"drop_fields": ("time",)},
+    "no ring": {"drop_fields": ("ring",)},
+    "deskewed 64-beam": {"lidar": "hdl64", "deskewed": True, "drop_fields": ("ring",)},
+    "time offset 10 ms": {"time_offset": 0.010},
+}
+MATRIX_SCENES = ("street", "indoor", "campus", "tunnel")
+
+__all__ = ["VARIATIONS", "MATRIX_SCENES", "TARGETS_M", "supported", "run_matrix", "matrix_ratios", "format_matrix",
+           "evaluate_recording", "check_targets", "check_ordering", "format_table", "run_cli", "main"]
 
 
-def _parse_runs(text: Optional[str]) -> List[Tuple[str, str]]:
-    if not text:
-        return list(RUNS)
-    out = []
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        scene, _, lidar = item.partition("/")
-        out.append((scene, lidar or "hdl32"))
+def supported(kwargs: dict, generate=None) -> Optional[str]:
+    """None when the simulator in use takes these `generate` kwargs (and knows their LiDAR), else why not."""
+    import inspect
+
+    from loglio2_ros import sim
+
+    generate = generate or sim.generate
+    params = inspect.signature(generate).parameters
+    missing = [k for k in kwargs if k not in params]
+    if missing:
+        return "the installed simulator has no generate(" + ", ".join(f"{k}=" for k in missing) + ")"
+    lidar = kwargs.get("lidar")
+    if lidar is not None and lidar not in sim.LIDAR_MODELS:
+        return f"the installed simulator has no LiDAR model {lidar!r} (has {', '.join(sim.LIDAR_MODELS)})"
+    return None
+
+
+def run_matrix(scenes: Sequence[str], variations: Dict[str, dict], duration: float, seed: int,
+               peers: Sequence[str], mode: str = "loglio2", generate=None) -> Dict[str, Dict[str, dict]]:
+    """{scene: {variation: {"kwargs", "unsupported" | "rows" (ours first, then each peer)}}}."""
+    from loglio2_ros import sim
+    from loglio2_ros.bench.peers import compare_on
+
+    generate = generate or sim.generate
+    out: Dict[str, Dict[str, dict]] = {}
+    for scene in scenes:
+        out[scene] = {}
+        for name, kw in variations.items():
+            cell = {"kwargs": {k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()}}
+            why = supported(kw, generate)
+            if why:
+                cell["unsupported"] = why
+                print(f"{scene:<8} {name:<18} UNSUPPORTED: {why}", flush=True)
+                out[scene][name] = cell
+                continue
+            kwargs = {"lidar": "hdl32", **kw}
+            t0 = time.perf_counter()
+            rec = generate(scene, seed=seed, duration=duration, **kwargs)
+            cell["scans"] = len(rec.scans)
+            cell["sim_s"] = time.perf_counter() - t0
+            cell["rows"] = compare_on(rec, peers=peers, ours_modes=(mode,))
+            del rec
+            ours = cell["rows"][0]["ate_rmse_m"]
+            peers_txt = ", ".join(f"{r['system']} {_f(r['ate_rmse_m'])}" for r in cell["rows"][1:])
+            print(f"{scene:<8} {name:<18} ours {_f(ours)} m | {peers_txt}", flush=True)
+            out[scene][name] = cell
     return out
+
+
+def matrix_ratios(matrix: Dict[str, Dict[str, dict]]) -> Dict[str, dict]:
+    """Per peer: ATE ratio peer / ours on every cell where both scored, its median and the cells it won.
+
+    A peer without a score where ours has one (diverged beyond alignment, crashed) counts as a loss of
+    the peer and is listed in `no_score`; its ratio is not invented."""
+    per: Dict[str, dict] = {}
+    for scene, cells in matrix.items():
+        for name, cell in cells.items():
+            rows = cell.get("rows")
+            if not rows:
+                continue
+            ours = rows[0]["ate_rmse_m"]
+            for r in rows[1:]:
+                if r.get("skipped_reason") and not r.get("errors"):
+                    continue   # not installed
+                d = per.setdefault(r["system"], {"ratios": {}, "no_score": []})
+                if r["ate_rmse_m"] is None or ours is None:
+                    d["no_score"].append(f"{scene}/{name}")
+                else:
+                    d["ratios"][f"{scene}/{name}"] = r["ate_rmse_m"] / max(ours, 1e-12)
+    for d in per.values():
+        v = list(d["ratios"].values())
+        d["median_ratio"] = float(np.median(v)) if v else None
+        d["peer_better"] = sorted(k for k, x in d["ratios"].items() if x < 1.0)
+    return per
+
+
+def format_matrix(matrix: Dict[str, Dict[str, dict]], ratios: Dict[str, dict]) -> str:
+    """Rows scene/variation; columns our ATE, then each peer's ATE and (ratio to ours)."""
+    systems: List[str] = []
+    for cells in matrix.values():
+        for cell in cells.values():
+            for r in (cell.get("rows") or [])[1:]:
+                if r["system"] not in systems:
+                    systems.append(r["system"])
+    head = f"{'scene / variation':<28} {'ours':>8}" + "".join(f" {s:>17}" for s in systems)
+    lines = [head, "-" * len(head)]
+    for scene, cells in matrix.items():
+        for name, cell in cells.items():
+            label = f"{scene} / {name}"
+            if "unsupported" in cell:
+                lines.append(f"{label:<28} UNSUPPORTED: {cell['unsupported']}")
+                continue
+            rows = cell["rows"]
+            ours = rows[0]["ate_rmse_m"]
+            by = {r["system"]: r for r in rows[1:]}
+            cells_txt = ""
+            for sname in systems:
+                r = by.get(sname)
+                if r is None or r["ate_rmse_m"] is None:
+                    note = "-" if r is None else ("crash" if "crashed" in (r.get("skipped_reason") or "")
+                                                  else ("n/a" if r.get("skipped_reason") else "fail"))
+                    cells_txt += f" {note:>17}"
+                else:
+                    ratio = f"({r['ate_rmse_m'] / ours:.1f}x)" if ours else ""
+                    cells_txt += f" {_f(r['ate_rmse_m']):>9} {ratio:>7}"
+            lines.append(f"{label:<28} {_f(ours):>8}{cells_txt}")
+    lines.append("-" * len(head))
+    lines.append(f"{'median peer / ours':<28} {'':>8}" + "".join(
+        f" {(_f((ratios.get(sname) or {}).get('median_ratio'), '.2f') + 'x'):>17}" for sname in systems))
+    return "\n".join(lines)
 
 
 def evaluate_recording(rec, modes: Sequence[str] = MODES) -> Dict[str, dict]:
@@ -63,7 +182,7 @@ def evaluate_recording(rec, modes: Sequence[str] = MODES) -> Dict[str, dict]:
 
 
 def check_targets(key: str, rows: Dict[str, dict]) -> Dict[str, dict]:
-    """Per mode: the target of issue 5 for this recording and whether it holds (None: no target)."""
+    """Per mode: the ATE target of this recording and whether it holds (None: no target)."""
     res = {}
     scene = key.split("/")[0]
     for mode, r in rows.items():
@@ -140,19 +259,10 @@ def format_table(table: Dict[str, Dict[str, dict]], checks: Dict[str, Dict[str, 
     return "\n".join(lines)
 
 
-def run_cli(args) -> int:
-    """Simulate each recording once, run every mode on it, print the table, write JSON (`args.json`)."""
+def run_modes(runs, modes, duration, seed) -> Tuple[dict, dict, dict]:
+    """Part `modes`: every mode on every recording; (table, checks, ordering), printed as it goes."""
     from loglio2_ros.sim import generate
 
-    duration = float(getattr(args, "duration", None) or 60.0)
-    seed = int(getattr(args, "seed", None) or 0)
-    runs = _parse_runs(getattr(args, "runs", None))
-    modes = [m.strip() for m in str(getattr(args, "modes", None) or ",".join(MODES)).split(",") if m.strip()]
-    for m in modes:
-        if m not in MODES:
-            raise ValueError(f"unknown mode {m!r}; choose from {', '.join(MODES)}")
-    report = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}, "duration_s": duration,
-              "seed": seed, "modes": modes, "recordings": {}}
     table, checks = {}, {}
     for scene, lidar in runs:
         key = f"{scene}/{lidar}"
@@ -166,13 +276,54 @@ def run_cli(args) -> int:
                   f"{_f((r['ms_per_scan'] or {}).get('mean'), '.1f')} ms/scan", flush=True)
         table[key] = rows
         checks[key] = check_targets(key, rows)
-        report["recordings"][key] = {"scene": scene, "lidar": lidar, "path_length_m": rec.meta.get("path_length_m"),
-                                     "modes": rows, "targets": checks[key]}
         del rec
-    ordering = check_ordering(table, modes)
-    report["ordering"] = ordering
+    return table, checks, check_ordering(table, modes)
+
+
+def run_cli(args) -> int:
+    """Part `modes` and/or `matrix` (`args.parts`), tables printed, JSON written to `args.json`."""
+    duration = float(getattr(args, "duration", None) or 20.0)
+    seed = int(getattr(args, "seed", None) or 0)
+    parts = [p.strip() for p in str(getattr(args, "parts", None) or "modes,matrix").split(",") if p.strip()]
+    for p in parts:
+        if p not in ("modes", "matrix"):
+            raise BenchError(f"unknown part {p!r}; choose from modes, matrix")
+    modes = [m.strip() for m in str(getattr(args, "modes", None) or ",".join(MODES)).split(",") if m.strip()]
+    for m in modes:
+        if m not in MODES:
+            raise BenchError(f"unknown mode {m!r}; choose from {', '.join(MODES)}")
+    report = {"machine": machine_info(), "duration_s": duration, "seed": seed,
+              "config": "defaults + sensor keys of each recording", "parts": parts}
+    text = []
+    if "modes" in parts:
+        table, checks, ordering = run_modes(parse_runs(getattr(args, "runs", None)), modes, duration, seed)
+        report["modes"] = modes
+        report["recordings"] = {k: {"modes": table[k], "targets": checks[k]} for k in table}
+        report["ordering"] = ordering
+        text.append(format_table(table, checks, ordering, modes))
+    if "matrix" in parts:
+        scenes = [x.strip() for x in str(getattr(args, "scenes", None) or ",".join(MATRIX_SCENES)).split(",") if x.strip()]
+        names = getattr(args, "variations", None)
+        names = list(VARIATIONS) if not names else [n.strip() for n in str(names).split(",") if n.strip()]
+        for n in names:
+            if n not in VARIATIONS:
+                raise BenchError(f"unknown variation {n!r}; choose from {', '.join(VARIATIONS)}")
+        peers = parse_peers(getattr(args, "peers", None))
+        report["peers"] = peers_report(peers)
+        matrix = run_matrix(scenes, {n: VARIATIONS[n] for n in names}, duration, seed, peers, mode=modes[0])
+        ratios = matrix_ratios(matrix)
+        report["matrix"] = matrix
+        report["matrix_ratios"] = ratios
+        report["matrix_unsupported"] = sorted({f"{n}: {c['unsupported']}" for cells in matrix.values()
+                                               for n, c in cells.items() if "unsupported" in c})
+        text.append(format_matrix(matrix, ratios))
+        if report["matrix_unsupported"]:
+            text.append("variations the installed simulator does not support:\n  "
+                        + "\n  ".join(report["matrix_unsupported"]))
+    report["machine"]["load_avg_end"] = list(os.getloadavg())
     print()
-    print(format_table(table, checks, ordering, modes))
+    print("\n\n".join(text))
+    print(f"machine: {report['machine']}")
     if getattr(args, "json", None):
         from loglio2_ros.bench.peers import _json_default
 
@@ -182,17 +333,10 @@ def run_cli(args) -> int:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    import argparse
+    """`python -m loglio2_ros.bench.accuracy ...` is `loglio2 bench accuracy ...`."""
+    from loglio2_ros.cli import main as cli_main
 
-    p = argparse.ArgumentParser(prog="python -m loglio2_ros.bench.accuracy",
-                                description="ATE per scene / LiDAR / mode vs the issue-5 targets and the paper's ordering")
-    p.add_argument("--json", help="write the report here")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds per recording (targets are for 60 s)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--runs", help="comma list of scene/lidar (default: %s)" % ",".join(f"{s}/{l}" for s, l in RUNS))
-    p.add_argument("--modes", default=",".join(MODES))
-    logging.basicConfig(level=logging.WARNING, format="[%(levelname)s] %(name)s: %(message)s")
-    return run_cli(p.parse_args(argv))
+    return cli_main(["bench", "accuracy", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,10 +1,12 @@
-"""`loglio2 bench peers`: ours beside KISS-ICP, RKO-LIO and GenZ-LIO on the same simulated recordings.
+"""`loglio2 bench peers`: ours beside DLIO, LIO-SAM, SE3-LIO, GenZ-LIO, RKO-LIO and KISS-ICP on the same
+simulated recordings.
 
-The comparison of issue 5 ("against the peers") and issue 8 item 2: every system receives the same
-in-memory recording (`loglio2_ros.sim.generate`), in arrival order (an IMU sample at its stamp, a scan
+Every system receives the same in-memory recording (`loglio2_ros.sim.generate`), in arrival order (an IMU sample at its stamp, a scan
 when its sweep ends), with the undistortion information it can use, and its *published default*
 configuration (only the sensor description — scan lines, extrinsic — is filled in where the peer asks
-for it). Each estimate is brought to the body (IMU) frame and scored with our own
+for it). Ours runs likewise with the default `Config` plus the sensor keys of the recording
+(`SENSOR_KEYS`: topics, LiDAR type, ring count, blind distance, extrinsic), never the generator's noise.
+Each estimate is brought to the body (IMU) frame and scored with our own
 `loglio2_ros.io.trajectory.evaluate` (ATE RMSE after SE(3) alignment). Peers are optional (`pip install
 '.[bench]'`): a missing one is reported as skipped with the reason, never an error.
 
@@ -21,6 +23,20 @@ How each peer is driven (read from its installed package source):
   `register_scan(..., timing_prepared=True)`; `Result.pose` is the body pose. Config: the packaged
   `configs/default/<velodyne|ouster>.yaml` with `preprocess.scan_line` and `mapping.extrinsic_t/_r` set
   from the recording (the file says these are placeholders to fill in).
+- DLIO and LIO-SAM (`evalio.pipelines.DLIO` / `LioSAM`, the pipelines compiled into the `evalio` wheel):
+  `set_params(default_params())`; `set_imu_params` gets gravity +z and the recording's IMU rate (DLIO
+  reads only the gravity; LIO-SAM gets the IMU noise of its published params.yaml, `LIO_SAM_IMU`), `set_lidar_params` the ring count, column count,
+  blind distance, maximum range and sweep rate, `set_imu_T_lidar` the extrinsic; then `initialize()`.
+  Each scan is handed over in evalio's standard form: stamped at the sweep start, per-point times relative
+  to it, organised row (ring) major with the missing returns as zero points, built from a packed cloud by
+  `evalio._cpp.helpers.pc2_to_evalio`. IMU samples go in through `add_imu` in arrival order;
+  `saved_estimates()` are IMU (body) poses, saved under the sweep start; DLIO's is its state at the
+  median point time (DLIO's scan stamp), so it is scored there. Without a ring field the rows are elevation bins, without a
+  time field the columns are azimuth bins and every point gets t = 0 (no deskewing information).
+- SE3-LIO (`se3_lio.SE3LIO`, LiDAR-inertial): `SE3LIOConfig()` defaults, `lidar_extrinsic` = T_IL;
+  scans and IMU are paired by its own `online_sync.OnlineSynchronizer` (the node's rule), then
+  `register_frame(points, per-point offsets in s, IMU rows [t, acc, gyro], sweep start)`; returns above
+  the blind distance only, as its node's `min_range`. `state.pose` is the body pose.
 
 Absolute times handed to the LiDAR-inertial peers are shifted by `EPOCH_S` (a plausible Unix time, as a
 driver would stamp them) and shifted back before scoring.
@@ -40,15 +56,26 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from loglio2_ros.bench import BenchError
+from loglio2_ros.replay import arrival_order, scan_end  # noqa: F401 (the harness's event order, re-exported)
+
 log = logging.getLogger(__name__)
 
-PEERS = ("kiss-icp", "rko-lio", "genz-lio")
-_MODULES = {"kiss-icp": "kiss_icp", "rko-lio": "rko_lio", "genz-lio": "genz_lio"}
+PEERS = ("dlio", "lio-sam", "se3-lio", "genz-lio", "rko-lio", "kiss-icp")
+_MODULES = {"kiss-icp": "kiss_icp", "rko-lio": "rko_lio", "genz-lio": "genz_lio", "dlio": "evalio",
+            "lio-sam": "evalio", "se3-lio": "se3_lio"}
+_DISTRIBUTIONS = {"dlio": "evalio", "lio-sam": "evalio"}   # peers shipped inside another package
+# the configuration keys that describe the sensors, not the estimator: all a user sets on a new recording
+SENSOR_KEYS = ("common.lid_topic", "common.imu_topic", "preprocess.lidar_type", "preprocess.scan_line",
+               "preprocess.blind", "mapping.extrinsic_T", "mapping.extrinsic_R")
 EPOCH_S = 1_700_000_000  # integer seconds added to the sim clock for peers that expect absolute stamps
-DIVERGED_M = 2.0         # the tunnel bound of issue 5: an ATE max beyond this counts as a divergence
+DIVERGED_M = 2.0         # an ATE max beyond this counts as a divergence
+# the built-in recordings: every scene on the 32-beam head, the street on the 16- and 64-beam heads
+RUNS: Tuple[Tuple[str, str], ...] = (("street", "hdl32"), ("indoor", "hdl32"), ("campus", "hdl32"),
+                                     ("tunnel", "hdl32"), ("street", "vlp16"), ("street", "os1-64"))
 
-__all__ = ["PEERS", "SystemRun", "peer_status", "arrival_order", "scan_end", "body_from_lidar_poses", "run_ours",
-           "run_kiss_icp", "run_rko_lio", "run_genz_lio", "score", "compare_on", "format_table", "run_cli"]
+__all__ = ["PEERS", "RUNS", "SENSOR_KEYS", "parse_runs", "parse_peers", "peers_report", "machine_info", "sensor_params", "SystemRun", "peer_status", "arrival_order", "scan_end", "body_from_lidar_poses", "run_ours",
+           "run_kiss_icp", "run_rko_lio", "run_genz_lio", "run_dlio", "run_lio_sam", "run_se3_lio", "run_peer", "score", "compare_on", "format_table", "run_cli"]
 
 
 @dataclass
@@ -77,40 +104,16 @@ class SystemRun:
 def peer_status(name: str) -> Tuple[bool, str]:
     """(installed, reason-or-version) for a peer name of `PEERS`; imports nothing heavy if absent."""
     if name not in _MODULES:
-        raise ValueError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
-    mod = _MODULES[name]
+        raise BenchError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+    mod, dist = _MODULES[name], _DISTRIBUTIONS.get(name, name)
     if importlib.util.find_spec(mod) is None:
-        return False, f"{name} is not installed (pip install {name}, or pip install '.[bench]')"
+        return False, f"{name} is not installed (pip install {dist}, or pip install '.[bench]')"
     try:
         from importlib.metadata import version
 
-        return True, version(name)
+        return True, (version(dist) if dist == name else f"{dist} {version(dist)}")
     except Exception:  # pragma: no cover - metadata missing but importable
         return True, "unknown version"
-
-
-def arrival_order(rec) -> Iterator[Tuple[str, int]]:
-    """('imu', j) / ('scan', k) events as a driver would deliver them: a scan when its sweep ends,
-    after every IMU sample stamped at or before that instant (same rule as `replay.run_pipeline_on_recording`)."""
-    imu_t = rec.imu.t
-    ends = np.array([scan_end(s) for s in rec.scans])
-    upto = np.searchsorted(imu_t, ends, side="right")
-    j = 0
-    for k, u in enumerate(upto):
-        while j < u:
-            yield "imu", j
-            j += 1
-        yield "scan", k
-    while j < len(imu_t):
-        yield "imu", j
-        j += 1
-
-
-def scan_end(scan) -> float:
-    """Sweep end on the sim clock: stamp + last per-point offset."""
-    if scan.time is not None and len(scan.time):
-        return float(scan.stamp + np.nanmax(scan.time))
-    return float(scan.stamp)
 
 
 def _finite_points(scan):
@@ -178,16 +181,24 @@ def _poses_to_arrays(run: SystemRun, stamps: List[float], poses: List[np.ndarray
 # ----------------------------------------------------------------------------------------------
 # ours
 # ----------------------------------------------------------------------------------------------
+def sensor_params(params: dict) -> dict:
+    """The sensor keys (`SENSOR_KEYS`) of a recording's params; the rest (noise, rates) stays at the defaults."""
+    return {k: params[k] for k in SENSOR_KEYS if k in params}
+
+
 def run_ours(rec, cfg=None, mode: Optional[str] = None, name: Optional[str] = None) -> SystemRun:
-    """Our pipeline on the recording (`replay.run_pipeline_on_recording`), config = `rec.params`."""
+    """Our pipeline on the recording (`replay.run_pipeline_on_recording`); by default the default `Config`
+    with the recording's sensor keys only (`sensor_params`)."""
     from loglio2_ros.core.config import Config
     from loglio2_ros.replay import run_pipeline_on_recording
 
+    source = "given Config"
     if cfg is None:
-        flat = dict(rec.params)
+        flat = sensor_params(rec.params)
         if mode:
             flat["odometry.mode"] = mode
-        cfg = Config.from_flat(flat, source="recording params")
+        cfg = Config.from_flat(flat, source="defaults + recording sensor keys")
+        source = "defaults + sensor keys " + ", ".join(sorted(flat))
     pipeline, results, wall = run_pipeline_on_recording(rec, cfg)
     run = SystemRun(name=name or f"loglio2_ros ({pipeline.mode})")
     run.scans_in = len(rec.scans)
@@ -196,8 +207,8 @@ def run_ours(rec, cfg=None, mode: Optional[str] = None, name: Optional[str] = No
     run.skipped = run.scans_in - len(results)
     poses = [_T(r.R, r.p) for r in results]
     _poses_to_arrays(run, [float(r.stamp) for r in results], poses)
-    run.config = {"source": "recording params (loglio2 sim params.yaml)", "mode": pipeline.mode}
-    run.inputs = "raw points, per-point time offsets, rings, IMU 200 Hz, extrinsic (LiDAR-inertial)"
+    run.config = {"source": source, "mode": pipeline.mode}
+    run.inputs = "raw points with the recording's fields (time, ring where present), IMU, extrinsic (LiDAR-inertial)"
     run.extra = {"degenerate_scans": int(pipeline.counters.get("degenerate_scans", 0)),
                  "resets": int(pipeline.counters.get("resets", 0)),
                  "timing_ms": {s: _mean_p95(v) for s, v in pipeline.timings.items()}}
@@ -414,7 +425,278 @@ def run_genz_lio(rec) -> SystemRun:
     return run
 
 
-RUNNERS: Dict[str, Callable] = {"kiss-icp": run_kiss_icp, "rko-lio": run_rko_lio, "genz-lio": run_genz_lio}
+# ----------------------------------------------------------------------------------------------
+# DLIO and LIO-SAM (the pipelines compiled into evalio)
+# ----------------------------------------------------------------------------------------------
+_EVALIO_CLASSES = {"dlio": ("DLIO", "DLIO"), "lio-sam": ("LioSAM", "LIO-SAM")}
+# LIO-SAM's published IMU noise (its config/params.yaml); evalio passes ImuParams into these fields, and
+# evalio's own ImuParams defaults (1e-5) are placeholders a dataset overrides
+LIO_SAM_IMU = {"accel": 3.9939570888238808e-03, "gyro": 1.5636343949698187e-03,
+               "accel_bias": 6.4356659353532566e-05, "gyro_bias": 3.5640318696367613e-05}
+
+
+def _sensor(rec) -> dict:
+    """Ring and column counts, sweep rate, blind distance and maximum range of the recording's LiDAR."""
+    m = rec.model
+    p = rec.params
+    return {"rows": int(p.get("preprocess.scan_line") or m.n_rings), "cols": int(m.n_cols),
+            "rate": float(m.rate_hz), "blind": float(p.get("preprocess.blind", m.min_range)),
+            "max_range": float(m.max_range)}
+
+
+def _imu_rate(rec) -> float:
+    return float(1.0 / np.median(np.diff(rec.imu.t)))
+
+
+def _organised_cloud(scan, sensor: dict) -> np.ndarray:
+    """Row (ring) major packed cloud (x, y, z, intensity f32, t u32 ns from the sweep start, ring u16),
+    missing returns as zero points: evalio's standard scan form. Column = the return's firing instant
+    (per-point time x rate x columns), or its azimuth bin when the cloud has no time field; row = the ring,
+    or the elevation bin between the scan's lowest and highest return (`scan_line` rows) without a ring field."""
+    rows, cols = sensor["rows"], sensor["cols"]
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("t", "<u4"), ("ring", "<u2")])
+    pts, times, ring, inten, _ = _finite_points(scan)
+    if times is not None:
+        col = np.round(times * sensor["rate"] * cols).astype(np.int64)
+    else:   # the sweep turns clockwise from +x (azimuth decreasing), as the simulated and Velodyne heads do
+        az = np.mod(-np.arctan2(pts[:, 1], pts[:, 0]), 2.0 * np.pi)
+        col = np.floor(az / (2.0 * np.pi) * cols).astype(np.int64)
+    col = np.clip(col, 0, cols - 1)
+    if ring is None:
+        elev = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+        lo, hi = (float(elev.min()), float(elev.max())) if len(elev) else (0.0, 1.0)
+        ring = np.floor((elev - lo) / max(hi - lo, 1e-9) * rows)
+    ring = np.clip(np.asarray(ring, np.int64), 0, rows - 1)
+    idx = ring * cols + col
+    a = np.zeros(rows * cols, dt)
+    a["ring"] = np.repeat(np.arange(rows, dtype=np.uint16), cols)
+    if times is not None:
+        a["t"] = np.tile(np.round(np.arange(cols) / cols / sensor["rate"] * 1e9).astype(np.uint32), rows)
+        a["t"][idx] = np.round(times * 1e9).astype(np.uint32)
+    a["x"][idx], a["y"][idx], a["z"][idx] = pts.T
+    if inten is not None:
+        a["intensity"][idx] = inten
+    return a
+
+
+def _evalio_fields():
+    from evalio._cpp.helpers import DataType, Field
+
+    names = (("x", "FLOAT32", 0), ("y", "FLOAT32", 4), ("z", "FLOAT32", 8), ("intensity", "FLOAT32", 12),
+             ("t", "UINT32", 16), ("ring", "UINT16", 20))
+    return [Field(name=n, datatype=getattr(DataType, d), offset=o) for n, d, o in names]
+
+
+def _run_evalio(rec, peer: str) -> SystemRun:
+    cls_name, display = _EVALIO_CLASSES[peer]
+    run = SystemRun(name=display)
+    ok, why = peer_status(peer)
+    if not ok:
+        run.skipped_reason = why
+        return run
+    import evalio.pipelines as pl
+    from evalio._cpp.helpers import PointCloudMetadata, fill_col_row_major, pc2_to_evalio
+    from evalio._cpp.types import SE3, SO3, ImuMeasurement, ImuParams, LidarParams, Stamp
+
+    from loglio2_ros.core.so3 import quat_from_matrix
+
+    sensor = _sensor(rec)
+    pipe = getattr(pl, cls_name)()
+    unused = pipe.set_params(pipe.default_params())   # every default explicitly (the C++ fields start unset)
+    g = ImuParams.up()
+    noise = LIO_SAM_IMU if peer == "lio-sam" else {"accel": g.accel, "gyro": g.gyro, "accel_bias": g.accel_bias,
+                                                   "gyro_bias": g.gyro_bias}
+    imu_params = ImuParams(**noise, bias_init=g.bias_init, integration=g.integration, gravity=g.gravity,
+                           rate=_imu_rate(rec))
+    pipe.set_imu_params(imu_params)
+    pipe.set_lidar_params(LidarParams(num_rows=sensor["rows"], num_columns=sensor["cols"], min_range=sensor["blind"],
+                                      max_range=sensor["max_range"], rate=sensor["rate"]))
+    R_LI, t_LI = rec.extrinsic
+    q = quat_from_matrix(np.asarray(R_LI, float))
+    pipe.set_imu_T_lidar(SE3(SO3(qx=q[0], qy=q[1], qz=q[2], qw=q[3]), np.asarray(t_LI, float)))
+    pipe.initialize()
+    fields = _evalio_fields()
+    imu = rec.imu
+    acc = _acc_mps2(rec)
+    epoch_ns = EPOCH_S * 1_000_000_000
+    imu_ns = epoch_ns + np.round(np.asarray(imu.t, float) * 1e9).astype(np.int64)
+    stamps, poses = [], []
+    run.scans_in = len(rec.scans)
+    # DLIO's state is the pose at the median point time of the scan (its scan_stamp), evalio saves it under
+    # the sweep start: the pose is scored at the median time, the others at the stamp they are saved under
+    at_median = {}
+    t_loop = time.perf_counter()
+
+    def collect():
+        for stamp, pose in pipe.saved_estimates():
+            ns = stamp.to_nsec()
+            stamps.append((ns - epoch_ns) * 1e-9 + at_median.get(ns, 0.0))
+            T = np.eye(4)
+            T[:3, :3] = quat_to_matrix(pose.rot)
+            T[:3, 3] = np.asarray(pose.trans, float)
+            poses.append(T)
+
+    def quat_to_matrix(r):
+        from loglio2_ros.core.so3 import matrix_from_quat
+
+        return matrix_from_quat(np.array([r.qx, r.qy, r.qz, r.qw]))
+
+    for kind, i in arrival_order(rec):
+        if kind == "imu":
+            pipe.add_imu(ImuMeasurement(Stamp.from_nsec(int(imu_ns[i])), np.asarray(imu.gyro[i], float),
+                                        np.asarray(acc[i], float)))
+            collect()
+            continue
+        scan = rec.scans[i]
+        cloud = _organised_cloud(scan, sensor)
+        meta = PointCloudMetadata(stamp=Stamp.from_nsec(epoch_ns + int(round(scan.stamp * 1e9))),
+                                  width=sensor["cols"], height=sensor["rows"], point_step=cloud.dtype.itemsize,
+                                  row_step=cloud.dtype.itemsize * sensor["cols"], is_bigendian=0, is_dense=0)
+        if peer == "dlio" and scan.time is not None and len(scan.time):
+            at_median[meta.stamp.to_nsec()] = float(np.median(scan.time))
+        mm = pc2_to_evalio(meta, fields, cloud.tobytes())
+        fill_col_row_major(mm)   # column indices of the organised cloud, as evalio's own loader sets them
+        n_before = len(stamps)
+        t0 = time.perf_counter()
+        try:
+            pipe.add_lidar(mm)
+        except Exception as e:
+            run.errors += 1
+            log.warning("%s raised on the scan at %.2f s: %s", display, scan.stamp, e)
+            continue
+        run.scan_ms.append((time.perf_counter() - t0) * 1e3)
+        collect()
+        if len(stamps) == n_before:
+            run.skipped += 1
+    run.wall_s = time.perf_counter() - t_loop
+    _poses_to_arrays(run, stamps, poses)
+    run.config = {"source": f"evalio.pipelines.{cls_name}.default_params() (published defaults, evalio "
+                            f"{pl.__name__.split('.')[0]})",
+                  **{k: v for k, v in pipe.default_params().items()},
+                  "imu_params": (LIO_SAM_IMU if peer == "lio-sam" else "gravity only (DLIO reads nothing else)"),
+                  "lidar_params": sensor, "unused_params": dict(unused)}
+    run.inputs = ("organised row-major scan (zero points where no return), stamp = sweep start, per-point t from "
+                  "the start (0 without a time field), IMU in m/s^2 in arrival order, extrinsic")
+    return run
+
+
+def run_dlio(rec) -> SystemRun:
+    """DLIO (evalio's compiled pipeline) with `DLIO.default_params()`."""
+    return _run_evalio(rec, "dlio")
+
+
+def run_lio_sam(rec) -> SystemRun:
+    """LIO-SAM (evalio's compiled pipeline) with `LioSAM.default_params()`."""
+    return _run_evalio(rec, "lio-sam")
+
+
+# ----------------------------------------------------------------------------------------------
+# SE3-LIO
+# ----------------------------------------------------------------------------------------------
+def run_se3_lio(rec) -> SystemRun:
+    """SE3-LIO with `SE3LIOConfig()` defaults, paired with the IMU by its own `OnlineSynchronizer`."""
+    run = SystemRun(name="SE3-LIO")
+    ok, why = peer_status("se3-lio")
+    if not ok:
+        run.skipped_reason = why
+        return run
+    from se3_lio import SE3LIO, SE3LIOConfig
+    from se3_lio.online_sync import OnlineSynchronizer
+
+    config = SE3LIOConfig()
+    odom = SE3LIO(config, _T_IL(rec))
+    sync = OnlineSynchronizer()
+    blind = _sensor(rec)["blind"]
+    imu = rec.imu
+    acc = _acc_mps2(rec)
+    t_imu = np.asarray(imu.t, float) + EPOCH_S
+    stamps, poses = [], []
+    run.scans_in = len(rec.scans)
+    t_loop = time.perf_counter()
+    for kind, i in arrival_order(rec):
+        if kind == "imu":
+            sync.add_imu([t_imu[i], *acc[i], *imu.gyro[i]])
+        else:
+            scan = rec.scans[i]
+            pts, times, _, _, _ = _finite_points(scan)
+            keep = np.einsum("ij,ij->i", pts, pts) > blind * blind
+            pts = pts[keep]
+            times = np.zeros(len(pts)) if times is None else times[keep]
+            order = np.argsort(times, kind="stable")
+            if len(pts) == 0:
+                run.skipped += 1
+                continue
+            sync.add_scan(float(scan.stamp) + EPOCH_S, pts[order], times[order])
+        for frame, imu_block in sync.drain():
+            t0 = time.perf_counter()
+            try:
+                state, _ = odom.register_frame(frame["pts"], frame["offsets"], imu_block, frame["header_ts"])
+            except Exception as e:
+                run.errors += 1
+                log.warning("SE3-LIO raised on the scan at %.2f s: %s", frame["header_ts"] - EPOCH_S, e)
+                continue
+            run.scan_ms.append((time.perf_counter() - t0) * 1e3)
+            stamps.append(float(state.stamp) - EPOCH_S)
+            poses.append(np.asarray(state.pose, float).copy())
+    run.skipped += run.scans_in - len(stamps) - run.errors - run.skipped
+    run.wall_s = time.perf_counter() - t_loop
+    _poses_to_arrays(run, stamps, poses)
+    run.config = {"source": "se3_lio.SE3LIOConfig() (published defaults)", **config.model_dump(),
+                  "lidar_extrinsic": "T_IL of the recording", "min_range": blind}
+    run.inputs = ("points above the blind distance (LiDAR frame) sorted by time, per-point offsets in s (0 without "
+                  "a time field), IMU rows [t, acc m/s^2, gyro] paired by its OnlineSynchronizer, extrinsic")
+    return run
+
+
+RUNNERS: Dict[str, Callable] = {"dlio": run_dlio, "lio-sam": run_lio_sam, "se3-lio": run_se3_lio,
+                                "genz-lio": run_genz_lio, "rko-lio": run_rko_lio, "kiss-icp": run_kiss_icp}
+
+
+_NAMES = {"dlio": "DLIO", "lio-sam": "LIO-SAM", "se3-lio": "SE3-LIO", "genz-lio": "GenZ-LIO", "rko-lio": "RKO-LIO",
+          "kiss-icp": "KISS-ICP"}
+
+
+def _child(name: str, rec, conn) -> None:
+    """Forked worker of `run_peer`: the peer's C++ stdout chatter goes to /dev/null, the run back by pipe."""
+    import faulthandler
+
+    faulthandler.disable()   # a native crash is reported by the parent, as the exit signal
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        conn.send(RUNNERS[name](rec))
+    except Exception as e:   # a Python-level failure of the harness or the peer: reported, not raised
+        conn.send(SystemRun(name=_NAMES[name], errors=1, skipped_reason=f"{name} raised {type(e).__name__}: {e}"))
+    finally:
+        conn.close()
+
+
+def run_peer(name: str, rec, isolate: bool = True) -> SystemRun:
+    """One peer on one recording; `isolate` runs it in a forked process, so a peer that kills its process
+    (a native crash: LIO-SAM, DLIO) becomes a failed row with the exit signal instead of ending the benchmark."""
+    if name not in RUNNERS:
+        raise BenchError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+    if not isolate or not peer_status(name)[0]:
+        return RUNNERS[name](rec)
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(name, rec, send), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        run = recv.recv()
+    except EOFError:
+        run = None
+    proc.join()
+    if run is None:
+        code = proc.exitcode
+        why = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        run = SystemRun(name=_NAMES[name], scans_in=len(rec.scans), errors=1,
+                        skipped_reason=f"{name} crashed ({why})")
+        log.warning("%s crashed on this recording (%s)", name, why)
+    return run
 
 
 # ----------------------------------------------------------------------------------------------
@@ -461,13 +743,13 @@ def compare_on(rec, peers: Sequence[str] = PEERS, ours_modes: Sequence[str] = ("
         rows.append(score(run_ours(rec, mode=mode), rec.gt))
     for name in peers:
         if name not in RUNNERS:
-            raise ValueError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
+            raise BenchError(f"unknown peer {name!r}; choose from {', '.join(PEERS)}")
         ok, why = peer_status(name)
         if not ok:
             log.warning("skipping %s: %s", name, why)
         elif progress:
             progress(name)
-        rows.append(score(RUNNERS[name](rec), rec.gt))
+        rows.append(score(run_peer(name, rec), rec.gt))
     return rows
 
 
@@ -502,30 +784,57 @@ def _warm_up_ours() -> float:
     return time.perf_counter() - t0
 
 
-def run_cli(args) -> int:
-    """`loglio2 bench peers [--json FILE] [--scenes street,tunnel] [--duration 30]`."""
-    from loglio2_ros.sim import generate
+def parse_runs(text: Optional[str]) -> List[Tuple[str, str]]:
+    """'street/hdl32,indoor' -> [(scene, lidar)] (lidar hdl32 when omitted); empty -> `RUNS`."""
+    if not text:
+        return list(RUNS)
+    out = []
+    for item in text.split(","):
+        scene, _, lidar = item.strip().partition("/")
+        if scene:
+            out.append((scene, lidar or "hdl32"))
+    return out
 
-    scenes = [s.strip() for s in str(getattr(args, "scenes", None) or "street,tunnel").split(",") if s.strip()]
-    duration = float(getattr(args, "duration", None) or 30.0)
-    lidar = getattr(args, "lidar", None) or "hdl32"
-    seed = int(getattr(args, "seed", None) or 0)
-    peers_arg = getattr(args, "peers", None)
-    peers_arg = ",".join(PEERS) if peers_arg is None else str(peers_arg)
-    peers = [p.strip() for p in peers_arg.split(",") if p.strip() and p.strip() != "none"]
-    modes = [m.strip() for m in str(getattr(args, "modes", None) or "loglio2").split(",") if m.strip()]
+
+def parse_peers(text: Optional[str]) -> List[str]:
+    """Comma list of `PEERS` names; None -> all, 'none' -> []."""
+    names = list(PEERS) if text is None else [p.strip() for p in str(text).split(",") if p.strip() and p.strip() != "none"]
+    for n in names:
+        if n not in RUNNERS:
+            raise BenchError(f"unknown peer {n!r}; choose from {', '.join(PEERS)}")
+    return names
+
+
+def peers_report(peers: Sequence[str]) -> dict:
+    """{peer: {installed, detail}}, printed one line each (a missing peer: SKIPPED with the reason)."""
     status = {}
     for p in peers:
         ok, why = peer_status(p)
         status[p] = {"installed": ok, "detail": why}
         print(f"{p:<9} {'installed ' + why if ok else 'SKIPPED: ' + why}", flush=True)
-    report = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
-              "duration_s": duration, "lidar": lidar, "seed": seed, "peers": status,
+    return status
+
+
+def machine_info() -> dict:
+    """CPU count, load average at the start and Python version: the context of every timing."""
+    return {"cpus": os.cpu_count(), "load_avg_1_5_15": list(os.getloadavg()), "python": sys.version.split()[0]}
+
+
+def run_cli(args) -> int:
+    """`loglio2 bench peers [--json FILE] [--runs street/hdl32,...] [--duration 20]`."""
+    from loglio2_ros.sim import generate
+
+    runs = parse_runs(getattr(args, "runs", None))
+    duration = float(getattr(args, "duration", None) or 20.0)
+    seed = int(getattr(args, "seed", None) or 0)
+    peers = parse_peers(getattr(args, "peers", None))
+    modes = [m.strip() for m in str(getattr(args, "modes", None) or "loglio2").split(",") if m.strip()]
+    report = {"machine": machine_info(), "duration_s": duration, "seed": seed, "peers": peers_report(peers),
               "divergence_threshold_m": DIVERGED_M, "recordings": {}}
     report["ours_warmup_s"] = _warm_up_ours()
     print(f"our JIT warm-up (not in the timings): {report['ours_warmup_s']:.1f} s", flush=True)
     table_in = {}
-    for scene in scenes:
+    for scene, lidar in runs:
         t0 = time.perf_counter()
         rec = generate(scene, seed=seed, duration=duration, lidar=lidar)
         key = f"{scene}/{lidar}/{duration:.0f}s"
@@ -536,8 +845,10 @@ def run_cli(args) -> int:
                                      "path_length_m": rec.meta.get("path_length_m"), "systems": rows}
         table_in[key] = rows
         del rec
+    report["machine"]["load_avg_end"] = list(os.getloadavg())
     print()
     print(format_table(table_in))
+    print(f"machine: {report['machine']}")
     if getattr(args, "json", None):
         Path(args.json).write_text(json.dumps(report, indent=2, default=_json_default))
         print(f"wrote {args.json}")
@@ -553,18 +864,10 @@ def _json_default(o):
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    import argparse
+    """`python -m loglio2_ros.bench.peers ...` is `loglio2 bench peers ...`."""
+    from loglio2_ros.cli import main as cli_main
 
-    p = argparse.ArgumentParser(prog="python -m loglio2_ros.bench.peers", description=__doc__.split("\n")[0])
-    p.add_argument("--json")
-    p.add_argument("--scenes", default="street,tunnel")
-    p.add_argument("--duration", type=float, default=30.0)
-    p.add_argument("--lidar", default="hdl32")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--peers", default=",".join(PEERS), help="comma list of %s, or none" % ", ".join(PEERS))
-    p.add_argument("--modes", default="loglio2", help="our modes to run beside them (comma list)")
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(name)s: %(message)s")
-    return run_cli(p.parse_args(argv))
+    return cli_main(["bench", "peers", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,23 +1,20 @@
-#!/usr/bin/env python3
-"""End-to-end latency of the ROS 2 node: cloud published -> /Odometry received, against the offline per-scan
-time of the same pipeline on the same recording (issue 6 target: node latency <= 1.5 x offline per-scan time).
+"""`loglio2 bench node-latency`: end-to-end latency of the ROS 2 node (cloud published -> /Odometry received)
+against the offline per-scan time of the same pipeline on the same recording (target: the node's latency
+at most `TARGET` x the offline per-scan time).
 
-    python bench/bench_node_latency.py [--bag DIR --params YAML] [--duration 10] [--json out.json]
+    loglio2 bench node-latency [--bag DIR --params YAML] [--duration 10] [--json out.json]
 
 Without --bag a street recording is simulated. The node replay runs first (numba caches warm on the first
 scans of both runs alike: the first 10 % of scans are left out of both statistics).
 """
-import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-os.environ.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+TARGET = 1.5
 
 
 def stats_ms(a):
@@ -28,16 +25,11 @@ def stats_ms(a):
             "max": float(a.max())}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--bag")
-    ap.add_argument("--params")
-    ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default %(default)s)")
-    ap.add_argument("--n-cols", type=int, default=None, help="simulated LiDAR columns (default: the model's)")
-    ap.add_argument("--domain-id", type=int, default=None)
-    ap.add_argument("--json")
-    args = ap.parse_args(argv)
-
+def run_cli(args) -> int:
+    """Node replay, then the offline run of the same messages; figures printed, JSON to `args.json`.
+    Exit code 1 when the latency ratio misses `TARGET`."""
+    os.environ.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")   # a local graph, before rclpy starts
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     from loglio2_ros.core.config import Config
     from loglio2_ros.io.bags import open_bag
     from loglio2_ros.replay import run_pipeline_on_bag
@@ -82,15 +74,15 @@ def main(argv=None) -> int:
         "offline_wall_s": off_wall,
         "latency_over_offline": ratio,
         "latency_over_offline_wall_per_scan": float(np.mean(lat_s) / off_per_scan_wall) if len(lat_s) else None,
-        "target": 1.5,
-        "pass": ratio is not None and ratio <= 1.5,
+        "target": TARGET,
+        "pass": ratio is not None and ratio <= TARGET,
     }
     L, O = out["node_latency_ms"], out["offline_pipeline_total_ms"]
     print(f"node latency (cloud published -> /Odometry received): mean {L['mean']:.1f} ms, p50 {L['p50']:.1f}, "
           f"p95 {L['p95']:.1f}, max {L['max']:.1f} over {lat_s.size} scans")
     print(f"offline per-scan pipeline time:                      mean {O['mean']:.1f} ms, p50 {O['p50']:.1f}, "
           f"p95 {O['p95']:.1f}; offline wall per scan {out['offline_wall_per_scan_ms']:.1f} ms")
-    print(f"latency / offline per-scan time = {ratio:.2f} (target <= 1.5): {'PASS' if out['pass'] else 'FAIL'}")
+    print(f"latency / offline per-scan time = {ratio:.2f} (target <= {TARGET}): {'PASS' if out['pass'] else 'FAIL'}")
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as f:
@@ -100,7 +92,3 @@ def main(argv=None) -> int:
 
         shutil.rmtree(tmp, ignore_errors=True)
     return 0 if out["pass"] else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
