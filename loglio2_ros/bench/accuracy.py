@@ -31,6 +31,7 @@ import numpy as np
 from loglio2_ros.bench import BenchError
 from loglio2_ros.bench.peers import DIVERGED_M, RUNS, machine_info, parse_peers, parse_runs, peers_report
 from loglio2_ros.core.config import MODES
+from loglio2_ros.sim import SCENES
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,7 @@ VARIATIONS: Dict[str, dict] = {
     "deskewed 64-beam": {"lidar": "hdl64", "deskewed": True, "drop_fields": ("ring",)},
     "time offset 10 ms": {"time_offset": 0.010},
 }
-MATRIX_SCENES = ("street", "indoor", "campus", "tunnel")
+MATRIX_SCENES = SCENES
 
 __all__ = ["VARIATIONS", "MATRIX_SCENES", "TARGETS_M", "supported", "run_matrix", "matrix_ratios", "format_matrix",
            "evaluate_recording", "check_targets", "check_ordering", "format_table", "run_cli", "main"]

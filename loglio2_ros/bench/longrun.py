@@ -136,7 +136,9 @@ def run_longrun(duration: float = 600.0, scene: str = DEFAULT_SCENE, seed: int =
     t_wall = time.perf_counter()
     rec = LazyRecording(scene, seed, duration, n_cols=n_cols)
     over = {} if det_range is None else {"mapping.det_range": float(det_range)}
-    cfg = Config.from_flat(dict(rec.params, **over))
+    from loglio2_ros.bench.peers import sensor_params
+
+    cfg = Config.from_flat(dict(sensor_params(rec.params), **over))
     pipe = Pipeline(cfg)
     imu = rec.imu
     t_s, ms, rss, roots, mbytes = [], [], [], [], []

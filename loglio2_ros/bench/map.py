@@ -1,6 +1,6 @@
 """`loglio2 bench map`: update and association ms per scan of the voxel map, LUFA against rigorous.
 
-The scans of a simulated street (`sim.generate`, hdl32) are brought to the world frame with the exact
+The scans of a simulated street (`sim.generate`, hdl32, from `DRIVE_IN_S` on) are brought to the world frame with the exact
 LiDAR pose of every point's firing instant (ground-truth undistortion, so the map sees no odometry error),
 voxel-downsampled with `core.preprocess.voxel_downsample` (0.4 m by default) and given range/bearing
 covariances (`core.uncertainty.point_covariance`) plus a small isotropic pose term. The same scans feed a
@@ -23,13 +23,16 @@ from loglio2_ros.core.uncertainty import point_covariance
 from loglio2_ros.core.voxel_map import VoxelMap
 
 
+DRIVE_IN_S = 6.0   # the simulated drive starts at rest: the scans from here on are at street speed
+
+
 def make_scans(n_scans, leaf, seed=0, sigma_d=0.04, sigma_omega_deg=0.1, pose_sigma=0.02):
     """[(points_w (M,3), covs_w (M,3,3), sensor position (3,))] of `n_scans` simulated street scans."""
     from loglio2_ros.sim import generate
 
-    rec = generate("street", seed=seed, duration=(n_scans + 1) * 0.1, lidar="hdl32", t_rest=0.0)
+    rec = generate("street", seed=seed, duration=DRIVE_IN_S + (n_scans + 1) * 0.1, lidar="hdl32")
     scans = []
-    for scan in rec.scans[:n_scans]:
+    for scan in [s for s in rec.scans if s.stamp >= DRIVE_IN_S][:n_scans]:
         ok = np.isfinite(scan.points).all(axis=1) & (np.linalg.norm(scan.points, axis=1) > 2.0)
         pts_l, t = scan.points[ok].astype(float), scan.stamp + scan.time[ok]
         R_WL, p_WL = rec.lidar_pose(t)

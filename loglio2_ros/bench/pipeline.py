@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 from numba.core import event as numba_event
 
-from loglio2_ros.core.config import Config
+from loglio2_ros.core.config import MODES, Config
+from loglio2_ros.bench.peers import sensor_params
 from loglio2_ros.core.odometry import STAGES
 
 _WARMUP_SNIPPET = """
@@ -67,7 +68,7 @@ def warmup_seconds(per_kernel: bool = False):
     from loglio2_ros.sim import generate
 
     rec = generate("street", seed=123, duration=2.6, lidar="hdl32")  # the simulator's own JIT is not counted
-    cfg = Config.from_flat(rec.params)
+    cfg = Config.from_flat(sensor_params(rec.params))
     timer = _CompileTimer()
     with timer:
         t0 = time.perf_counter()
@@ -148,7 +149,7 @@ def run_once(rec, cfg: Config, skip: int = 3) -> dict:
 PAPER_MAP_UPDATE_MS = {"loglio2": 19.13, "log2i": 28.67, "pvlio": 37.98}
 
 
-def map_update_by_mode(rec, cfg: Config, modes=("loglio2", "log2i", "pvlio"), repeats: int = 2) -> dict:
+def map_update_by_mode(rec, cfg: Config, modes=MODES, repeats: int = 2) -> dict:
     """Map-update cost of each odometry mode on the same recording, the runs interleaved (mode order
     repeated `repeats` times) so the machine's drift hits all modes alike.
 
@@ -199,7 +200,7 @@ def run_cli(args) -> int:
     t0 = time.perf_counter()
     rec = generate("street", seed=0, duration=duration, lidar="hdl32")
     report["sim_s"] = time.perf_counter() - t0
-    cfg = Config.from_yaml(args.params) if args.params else Config.from_flat(rec.params)
+    cfg = Config.from_yaml(args.params) if args.params else Config.from_flat(sensor_params(rec.params))
     warm = generate("street", seed=1, duration=3.0, lidar="hdl32")
     run_once(warm, cfg)  # in-process warm-up so the measured run has no compilation
 
@@ -250,7 +251,7 @@ def _print(report: dict) -> None:
         print(f"  {s['leaf_m']:.1f} m  {s['points_per_scan']:7.0f}  {s['total_ms']:6.1f} ms  {s['ate_rmse_m']:.3f} m")
     bm = report["map_update_by_mode"]
     print(f"map update by mode ({bm['duration_s']:.0f} s street), mean ms (runs), LUFA steps, rigorous refits, ATE:")
-    for mode in ("loglio2", "log2i", "pvlio"):
+    for mode in MODES:
         v = bm.get(mode)
         if v:
             runs = ", ".join(f"{x:.2f}" for x in v["map_update_ms_runs"])
