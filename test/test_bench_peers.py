@@ -278,3 +278,19 @@ def test_matrix_ratios_closed_form():
     assert r["SE3-LIO"]["median_ratio"] == pytest.approx(0.5) and r["SE3-LIO"]["no_score"] == ["street/no time"]
     assert r["SE3-LIO"]["peer_better"] == ["street/defaults"]
     assert "RKO-LIO" not in r                     # not installed: no row, no ratio
+
+
+def test_accuracy_cli_matrix_part_writes_json(tmp_path, capsys):
+    out = tmp_path / "acc.json"
+    args = types.SimpleNamespace(json=str(out), parts="matrix", scenes="street", variations="defaults",
+                                 duration=2.0, peers="none", seed=0, modes=None, runs=None)
+    assert A.run_cli(args) == 0
+    rep = json.loads(out.read_text())
+    cell = rep["matrix"]["street"]["defaults"]
+    assert cell["rows"][0]["ate_rmse_m"] < 0.1 and cell["scans"] == 20
+    assert rep["config"] == "defaults + sensor keys of each recording" and "load_avg_1_5_15" in rep["machine"]
+    assert "street / defaults" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="unknown variation"):
+        A.run_cli(types.SimpleNamespace(json=None, parts="matrix", variations="warp", peers="none"))
+    with pytest.raises(ValueError, match="unknown part"):
+        A.run_cli(types.SimpleNamespace(json=None, parts="everything"))
