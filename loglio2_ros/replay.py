@@ -1,6 +1,8 @@
 """Offline runner (`loglio2 replay BAG --offline`), the run summary shared with the node replay, plots, demo.
 
-No ROS needed: the bag is read with rosbags, decoded to arrays and fed to the same `Pipeline` the node uses.
+No ROS needed: a bag (read with rosbags, decoded to arrays) or an in-memory recording (`arrival_order`:
+the order a driver delivers its messages in) is fed to the same `Pipeline` the node uses. The replay
+through the ROS 2 node is `loglio2_ros.ros.replay`; it writes its summary with `finish_run` from here.
 """
 from __future__ import annotations
 
