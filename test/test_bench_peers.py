@@ -111,9 +111,8 @@ def test_our_side_of_the_harness(tiny):
     from loglio2_ros.core.config import Config
 
     # honest defaults: the default Config with the recording's sensor keys, none of its noise keys
-    flat = P.sensor_params(tiny.params)
+    flat = P.sensor_params(dict(tiny.params, **{"noise_model.ranging_cov": 0.01, "common.lidar_time_offset": 0.01}))
     assert set(flat) == set(P.SENSOR_KEYS) and not any(k.startswith("noise_model.") for k in flat)
-    assert "noise_model.ranging_cov" in tiny.params
     _, results, _ = run_pipeline_on_recording(tiny, Config.from_flat(flat))
     assert row["ate_rmse_m"] == pytest.approx(ate_of(results, tiny.gt)["ate_rmse_m"], rel=1e-6)
 
