@@ -7,11 +7,10 @@ when there is one, else a uniform 64-beam table) and the real Ouster OS-1-128 sc
 warm-up call); "preprocess" is the whole `preprocess.preprocess` call with the default configuration, once with
 the cloud's ring and time fields and once without them (recovered). Prints a table and writes JSON.
 
-Usage: python bench/bench_frontend.py [--json out.json] [--repeats N]
+Usage: loglio2 bench frontend [--json out.json] [--repeats N] (from a source checkout: the real scan is test/data)
 """
 from __future__ import annotations
 
-import argparse
 import json
 import lzma
 import sys
@@ -109,11 +108,8 @@ def bench_cloud(name, msg, scan, cfg, repeats):
     return row
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", help="write the figures here")
-    ap.add_argument("--repeats", type=int, default=7)
-    args = ap.parse_args(argv)
+def run_cli(args) -> int:
+    """`loglio2 bench frontend [--json F] [--repeats N]`."""
     clouds = []
     for name, lidar, cols in (("vlp16 16x1800", "vlp16", None), ("hdl32 32x1800", "hdl32", None),
                               ("64x2000", "hdl64", 2000)):
@@ -143,4 +139,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from loglio2_ros.cli import main
+
+    sys.exit(main(["bench", "frontend"] + sys.argv[1:]))
