@@ -24,7 +24,7 @@ EXAMPLES = """examples:
   loglio2 bench accuracy --parts matrix          scene x variation robustness matrix, ours and the peers
 """
 
-from loglio2_ros.core.config import MODES
+from loglio2_ros.core.config import DEFAULT_MODE, MODES
 
 SCENES = ("street", "indoor", "campus", "tunnel")
 LIDARS = ("hdl32", "vlp16", "os1-64", "hdl64", "os1-128")
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="simulate a short recording, run the odometry, print ATE and timing")
     _add_sim_args(p, duration=20.0)
     p.add_argument("--out", default="demo_out", help="output directory (default %(default)s)")
-    p.add_argument("--mode", choices=MODES, default="loglio2")
+    p.add_argument("--mode", choices=MODES, default=DEFAULT_MODE)
 
     p = sub.add_parser("sim", help="write a synthetic recording: bag, groundtruth.tum, params.yaml")
     _add_sim_args(p, duration=30.0)
@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--duration", type=float, default=20.0)
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--peers", help=f"comma list of {PEERS} (default all; 'none' for ours only)")
-    b.add_argument("--modes", help="our modes, comma list (default loglio2)")
+    b.add_argument("--modes", help="our modes, comma list (default: the configured default mode)")
     b = bsub.add_parser("accuracy", help="our ATE per recording / mode, and the robustness matrix with the peers")
     b.add_argument("--json")
     b.add_argument("--parts", default="modes,matrix", help="modes and/or matrix (default %(default)s)")
@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds per recording (default %(default)s; the per-recording targets are for 60 s)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--runs", help="part modes: comma list of scene/lidar (default: every built-in recording)")
-    b.add_argument("--modes", help="comma list (default loglio2,log2i,pvlio; the matrix runs the first)")
+    b.add_argument("--modes", help="comma list (default loglio2,log2i,pvlio; the matrix runs the default mode if listed, else the first)")
     b.add_argument("--scenes", help="part matrix: comma list (default street,indoor,campus,tunnel)")
     b.add_argument("--variations", help="part matrix: comma list of variation names (default all)")
     b.add_argument("--peers", help=f"part matrix: comma list of {PEERS} (default all; 'none')")

@@ -30,7 +30,7 @@ import numpy as np
 
 from loglio2_ros.bench import BenchError
 from loglio2_ros.bench.peers import DIVERGED_M, RUNS, machine_info, parse_peers, parse_runs, peers_report
-from loglio2_ros.core.config import MODES
+from loglio2_ros.core.config import DEFAULT_MODE, MODES
 from loglio2_ros.sim import SCENES
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,7 @@ def supported(kwargs: dict, generate=None) -> Optional[str]:
 
 
 def run_matrix(scenes: Sequence[str], variations: Dict[str, dict], duration: float, seed: int,
-               peers: Sequence[str], mode: str = "loglio2", generate=None) -> Dict[str, Dict[str, dict]]:
+               peers: Sequence[str], mode: str = DEFAULT_MODE, generate=None) -> Dict[str, Dict[str, dict]]:
     """{scene: {variation: {"kwargs", "unsupported" | "rows" (ours first, then each peer)}}}."""
     from loglio2_ros import sim
     from loglio2_ros.bench.peers import compare_on
@@ -311,7 +311,8 @@ def run_cli(args) -> int:
                 raise BenchError(f"unknown variation {n!r}; choose from {', '.join(VARIATIONS)}")
         peers = parse_peers(getattr(args, "peers", None))
         report["peers"] = peers_report(peers)
-        matrix = run_matrix(scenes, {n: VARIATIONS[n] for n in names}, duration, seed, peers, mode=modes[0])
+        matrix = run_matrix(scenes, {n: VARIATIONS[n] for n in names}, duration, seed, peers,
+                            mode=DEFAULT_MODE if DEFAULT_MODE in modes else modes[0])
         ratios = matrix_ratios(matrix)
         report["matrix"] = matrix
         report["matrix_ratios"] = ratios

@@ -57,6 +57,7 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 
 from loglio2_ros.bench import BenchError
+from loglio2_ros.core.config import DEFAULT_MODE
 from loglio2_ros.replay import arrival_order, scan_end  # noqa: F401 (the harness's event order, re-exported)
 
 log = logging.getLogger(__name__)
@@ -733,7 +734,7 @@ def score(run: SystemRun, gt) -> dict:
     return out
 
 
-def compare_on(rec, peers: Sequence[str] = PEERS, ours_modes: Sequence[str] = ("loglio2",),
+def compare_on(rec, peers: Sequence[str] = PEERS, ours_modes: Sequence[str] = (DEFAULT_MODE,),
                progress: Optional[Callable[[str], None]] = None) -> List[dict]:
     """Ours (each mode) and every peer on one recording, one after the other in this process."""
     rows = []
@@ -828,7 +829,7 @@ def run_cli(args) -> int:
     duration = float(getattr(args, "duration", None) or 20.0)
     seed = int(getattr(args, "seed", None) or 0)
     peers = parse_peers(getattr(args, "peers", None))
-    modes = [m.strip() for m in str(getattr(args, "modes", None) or "loglio2").split(",") if m.strip()]
+    modes = [m.strip() for m in str(getattr(args, "modes", None) or DEFAULT_MODE).split(",") if m.strip()]
     report = {"machine": machine_info(), "duration_s": duration, "seed": seed, "peers": peers_report(peers),
               "divergence_threshold_m": DIVERGED_M, "recordings": {}}
     report["ours_warmup_s"] = _warm_up_ours()

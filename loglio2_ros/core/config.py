@@ -22,6 +22,7 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 # integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
+DEFAULT_MODE = "log2i"  # odometry.mode: the exact O(1) rigorous plane covariance from moments
 RING_RECOVERY = ("auto", "elevation")
 # preprocess.timestamp_unit: the reference's codes (preprocess.h SEC, MS, US, NS) and -1 = detect from the spread
 TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
@@ -255,7 +256,7 @@ class Normal:
 
 @dataclass
 class Odometry:
-    mode: str = field(default="log2i", metadata=_meta(
+    mode: str = field(default=DEFAULT_MODE, metadata=_meta(
         "log2i (full point model, rigorous plane covariance recomputed exactly in O(1) from moments; the cheapest "
         "exact mode) | loglio2 (full model + the paper's LUFA, the ablation) | pvlio (range + bearing, rigorous)",
         _choice(MODES)))
