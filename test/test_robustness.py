@@ -593,13 +593,15 @@ def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, capl
 
 def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog):
     """Clouds without per-point time (recovered from the azimuth: undistortion stays on) and without ring
-    (rings recovered): one warning for the rings for the whole run, none for the times, every scan processed,
-    the estimate still follows the ground truth."""
+    (rings recovered): one log line for each recovery for the whole run, no warning, both counted per scan,
+    every scan processed, the estimate still follows the ground truth."""
     bare = [("scan", _copy_scan(e[1], ring=None, time=None)) if e[0] == "scan" else e for e in events]
-    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+    with caplog.at_level(logging.INFO, logger="loglio2_ros"):
         pipe, results = run_events(rec, bare)
-    assert not warnings_matching(caplog, "no per-point time")
-    assert len(warnings_matching(caplog, "no ring field")) == 1
+    assert not warnings_matching(caplog, "no per-point time") and not warnings_matching(caplog, "no ring field")
+    assert len([r for r in caplog.records if "no ring field: rings recovered" in r.getMessage()]) == 1
+    assert len([r for r in caplog.records if "no time field: per-point times from the azimuth" in r.getMessage()]) == 1
+    assert pipe.counters["derived_rings"] == pipe.counters["derived_times"] == pipe.counters["scans"]
     assert_finite(results)
     assert len(results) >= len(rec.scans) - pipe.counters["scans_skipped_init"] - 1
     ate = ate_of(results, rec.gt)["ate_rmse_m"]
