@@ -23,7 +23,7 @@ EXAMPLES = """examples:
 """
 
 SCENES = ("street", "indoor", "campus", "tunnel")
-LIDARS = ("hdl32", "vlp16", "os1-64")
+LIDARS = ("hdl32", "vlp16", "os1-64", "avia", "mid360")
 MODES = ("loglio2", "log2i", "pvlio")
 
 
@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default="mcap")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
+    p.add_argument("--livox-format", dest="livox_format", choices=("pointcloud2", "custom"), default="pointcloud2",
+                   help="Livox LiDARs: PointCloud2 (driver xfer_format 0) or livox_ros_driver2 CustomMsg")
 
     p = sub.add_parser("replay", help="run a recording through the pipeline (--offline) or through the ROS 2 node")
     p.add_argument("bag", help="ROS 2 bag directory (sqlite3/mcap) or ROS 1 .bag")

@@ -11,6 +11,7 @@ Every column fires at its own instant t_c = stamp + c / n_cols / rate from the L
 test before exact ray-primitive intersection.
 """
 from dataclasses import dataclass
+import functools
 import logging
 
 import numpy as np
@@ -35,6 +36,7 @@ class LidarModel:
     lidar_type: int = 2               # preprocess.lidar_type (2 Velodyne, 3 Ouster)
     timestamp_unit: int = 0           # preprocess.timestamp_unit (0 s, 3 ns)
     topic: str = "/velodyne_points"
+    imu_in_g: bool = False            # the sensor's built-in IMU reports acceleration in g
 
     def elevations(self):
         return np.deg2rad(np.linspace(self.elev_min_deg, self.elev_max_deg, self.n_rings))
@@ -43,6 +45,11 @@ class LidarModel:
         d = dict(self.__dict__)
         d["n_cols"] = int(n_cols)
         return LidarModel(**d)
+
+    def sweep(self, stamp, scene_arrays, origins, rots, noise, rng):
+        """One sweep starting at `stamp` from the per-column poses (`simulate_sweep`); a spinning LiDAR
+        fires the same beams every sweep."""
+        return simulate_sweep(self, scene_arrays, origins, rots, noise, rng, _cached_directions(self))
 
 
 MODELS = {
@@ -76,6 +83,11 @@ def beam_directions(model: LidarModel):
                      np.zeros(d.shape[:2])], -1)
     e_el = np.stack([-se * ca, -se * sa, np.broadcast_to(ce, d.shape[:2])], -1)
     return d, e_az, e_el
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_directions(model: LidarModel):
+    return beam_directions(model)
 
 
 @njit(cache=True, nogil=True)
@@ -333,3 +345,8 @@ def simulate_sweep(model: LidarModel, scene_arrays, origins, rots, noise: LidarN
     inten = (255.0 * refl[prim] * (0.25 + 0.75 * out_c.ravel()[m])).astype(np.float32)
     return dict(points=pts, ring=rings.ravel()[m].astype(np.int16), col=cols.ravel()[m].astype(np.int64),
                 intensity=inten, prim=prim, counters=counters)
+
+
+from .livox import MODELS as _LIVOX_MODELS  # noqa: E402  (the Livox models build on LidarModel)
+
+MODELS.update(_LIVOX_MODELS)

@@ -15,7 +15,7 @@ import numpy as np
 from ..core import so3
 from ..core.measurements import ImuSamples, Scan
 from .imu import GRAVITY, ImuNoise, simulate_imu
-from .lidar import LidarModel, LidarNoise, beam_directions, get_model, simulate_sweep
+from .lidar import LidarModel, LidarNoise, get_model
 from .motion import Trajectory, make_trajectory
 from .scenes import SCENES, Scene, build_scene
 
@@ -109,6 +109,7 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         raise ValueError(f"duration {duration} s is shorter than one sweep ({1.0 / model.rate_hz} s)")
     if imu_rate <= 0:
         raise ValueError("imu_rate must be positive")
+    imu_in_g = bool(imu_in_g) or model.imu_in_g
     r_traj, r_scene, r_imu, r_lidar = _rngs(scene, seed)
     lnoise_nom = lidar_noise or LidarNoise()
     inoise_nom = imu_noise or ImuNoise()
@@ -141,7 +142,6 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
     gt = (t_imu, st.p.copy(), quat)
 
     # motion-distorted sweeps
-    dirs = beam_directions(model)
     n_scans = int(np.floor(duration * model.rate_hz + 1e-9))
     period = 1.0 / model.rate_hz
     col_off = np.arange(model.n_cols) / model.n_cols * period
@@ -155,13 +155,15 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         R_WL = sk.R @ R_LI
         p_WL = sk.p + sk.R @ t_LI
         t0 = time.perf_counter()
-        sw = simulate_sweep(model, arrays, p_WL, R_WL, lnoise, r_lidar, dirs)
+        sw = model.sweep(stamp, arrays, p_WL, R_WL, lnoise, r_lidar)
         t_cast += time.perf_counter() - t0
         for key in totals:
             totals[key] += sw["counters"][key]
+        scan_meta = {"counters": sw["counters"]}
+        if "tag" in sw:  # Livox: the driver's per-point tags
+            scan_meta.update(tag=sw["tag"], lidar_type="livox")
         scans.append(Scan(stamp=stamp, points=sw["points"], intensity=sw["intensity"], ring=sw["ring"],
-                          time=col_off[sw["col"]], time_unit="s", frame_id=LIDAR_FRAME,
-                          meta={"counters": sw["counters"]}))
+                          time=col_off[sw["col"]], time_unit="s", frame_id=LIDAR_FRAME, meta=scan_meta))
     wall = time.perf_counter() - t_wall
     meta = {
         "scene": scene, "seed": int(seed), "duration": duration, "lidar": model.name, "n_cols": model.n_cols,
@@ -210,7 +212,7 @@ def _remove_old_bag(bag: Path) -> None:
         bag.unlink()
 
 
-def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) -> dict:
+def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False, livox_format="pointcloud2") -> dict:
     """Write out_dir/bag (ROS 2 bag dir, or bag.bag for ros1), groundtruth.tum, params.yaml.
 
     Messages are written in arrival order: a sweep when its last column has fired (bag time =
@@ -220,6 +222,7 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
     from ..io.bags import BagWriter, imu_message, pointcloud_message
     from ..io.pointcloud import cloud_array
     from ..io.trajectory import write_tum
+    from .livox import custom_msgtype, livox_cdr
 
     if storage not in ("mcap", "sqlite3", "ros1"):
         raise ValueError(f"unknown storage {storage!r}; use mcap, sqlite3 or ros1")
@@ -237,13 +240,17 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
     events.sort()
     with BagWriter(bag, storage=storage) as w:
         w.add_topic(imu_topic, "sensor_msgs/msg/Imu")
-        w.add_topic(lid_topic, "sensor_msgs/msg/PointCloud2")
+        custom = layout == "livox" and livox_format == "custom"
+        w.add_topic(lid_topic, custom_msgtype(storage) if custom else "sensor_msgs/msg/PointCloud2")
         for t_arr, kind, i in events:
             t_ns = int(round(t_arr * 1e9))
             if kind == 1:
                 w.write(imu_topic, t_ns, imu_message(rec.imu.t[i], rec.imu.gyro[i], rec.imu.acc[i], frame_id=IMU_FRAME))
             else:
                 s = rec.scans[i]
+                if layout == "livox":
+                    w.write_raw(lid_topic, t_ns, livox_cdr(s, livox_format, LIDAR_FRAME))
+                    continue
                 arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=layout)
                 w.write(lid_topic, t_ns, pointcloud_message(arr, s.stamp, frame_id=LIDAR_FRAME))
     gt_path = out / "groundtruth.tum"
@@ -260,7 +267,8 @@ def run_cli(args) -> int:
                    imu_in_g=bool(getattr(args, "imu_in_g", False)))
     t_gen = time.perf_counter() - t0
     paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"),
-                            overwrite=bool(getattr(args, "overwrite", False)))
+                            overwrite=bool(getattr(args, "overwrite", False)),
+                            livox_format=getattr(args, "livox_format", "pointcloud2"))
     wall = time.perf_counter() - t0
     m = rec.meta
     pts = np.array([len(s) for s in rec.scans])
