@@ -15,6 +15,7 @@ from typing import Any, Iterable, Iterator, Optional
 
 import numpy as np
 
+from loglio2_ros.io import livox
 from loglio2_ros.io.pointcloud import PointCloudError, _rosbags_typestore, pointcloud2_to_scan, to_pointcloud2
 
 log = logging.getLogger(__name__)
@@ -31,8 +32,9 @@ class BagError(RuntimeError):
 
 
 def typestore():
-    """The shared ROS 2 Jazzy rosbags typestore (messages are built and serialised with it)."""
-    return _rosbags_typestore()
+    """The shared ROS 2 Jazzy rosbags typestore (messages are built and serialised with it), with the
+    Livox CustomMsg definitions."""
+    return livox.register_types(_rosbags_typestore())
 
 
 @functools.lru_cache(maxsize=1)
@@ -44,7 +46,7 @@ def _ros1_typestore():
     ts = get_typestore(Stores.ROS1_NOETIC)
     if "tf2_msgs/msg/TFMessage" not in ts.types:
         ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    return ts
+    return livox.register_types(ts)
 
 
 def _one_line(err: BaseException) -> str:
@@ -574,9 +576,15 @@ class BagReader:
             raise BagError(f"topic {lidar_topic!r} has type {self._conns[lidar_topic]}, expected {wrong}: it is given "
                            f"as both the LiDAR ({POINTCLOUD2}) and the IMU ({IMU}) topic; "
                            f"topics found: {self._describe_topics()}")
-        topics = self._check_topics([lidar_topic, imu_topic], {lidar_topic: POINTCLOUD2, imu_topic: IMU})
+        in_bag = self._conns.get(lidar_topic, "")
+        lidar_msg = in_bag if livox.is_custom_msg(in_bag) else POINTCLOUD2  # or a Livox CustomMsg
+        topics = self._check_topics([lidar_topic, imu_topic], {lidar_topic: lidar_msg, imu_topic: IMU})
         for topic, msgtype, t_ns, raw, ros1 in self._iter(topics):
             try:
+                if topic == lidar_topic and lidar_msg != POINTCLOUD2:  # decoded from its bytes: no object per point
+                    rec = ("scan", livox.custom_to_scan(livox.decode_custom(raw, ros1), time_offset=time_offset))
+                    yield rec
+                    continue
                 msg = self._deserialize(raw, msgtype, ros1)
                 if topic == lidar_topic:
                     rec = ("scan", pointcloud2_to_scan(msg, time_offset=time_offset, lidar_type=lidar_type,
@@ -589,7 +597,7 @@ class BagReader:
                         (float(st.sec) + float(st.nanosec) * 1e-9, np.array([av.x, av.y, av.z]), np.array([la.x, la.y, la.z])),
                     )
             except PointCloudError as err:
-                self._skip("bad PointCloud2 at %d ns skipped: %s", t_ns, err)
+                self._skip("bad %s at %d ns skipped: %s", lidar_msg, t_ns, err)
                 continue
             except Exception as err:  # noqa: BLE001 - corrupt payload
                 self._skip("unreadable %s message at %d ns skipped: %s", topic, t_ns, _one_line(err))

@@ -212,10 +212,11 @@ def _guess_type(names: tuple) -> str:
     return "generic"
 
 
-def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
+def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str], absolute: Optional[bool] = None):
     """Per-point offsets (s) and the shift of the scan start relative to the header stamp.
 
-    Returns (offsets f64, start_shift_s, unit, meta). Offsets are >= 0 when any is finite.
+    `absolute`: True when the field is documented as a clock stamp (Livox `timestamp`), None to judge it
+    from the values. Returns (offsets f64, start_shift_s, unit, meta). Offsets are >= 0 when any is finite.
     """
     vals = raw.astype(np.float64)
     finite = np.isfinite(vals)
@@ -232,7 +233,8 @@ def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
         unit = meta["time_field_unit"] = forced_unit
     spread = vmax - vmin
     # "absolute" = a stamp (epoch s/ns, ...) rather than an offset: much larger than the spread
-    absolute = vmin * scale > 1.0 and abs(vmin) > 1e3 * spread
+    if absolute is None:
+        absolute = vmin * scale > 1.0 and abs(vmin) > 1e3 * spread
     if absolute:
         t0 = vmin * scale
         offsets = (vals - vmin) * scale
@@ -303,7 +305,9 @@ def pointcloud2_to_scan(
     if f is None or n == 0:
         times, unit = (None, "none") if f is None else (np.zeros(0), "s")
     else:
-        times, shift, unit, m = _time_offsets(scalar(f), header_s, None if time_unit == "auto" else time_unit)
+        stamped = lidar_type == "livox" and f == "timestamp"  # livox_ros_driver2: absolute ns
+        times, shift, unit, m = _time_offsets(scalar(f), header_s, None if time_unit == "auto" else time_unit,
+                                              absolute=True if stamped else None)
         meta.update(m)
         meta["time_field"] = f
         stamp += shift
