@@ -22,6 +22,8 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 # integer codes of the reference (preprocess.h: 1 AVIA/Livox, 2 Velodyne, 3 Ouster); 4 Hesai, 5 generic are ours
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
+NORMAL_METHODS = ("auto", "ring_fals", "neighbour")  # normal.normal_method
+TAG_FILTERS = ("noise", "fastlio", "none")  # preprocess.livox_tag_filter
 # preprocess.timestamp_unit: the reference's codes (preprocess.h SEC, MS, US, NS) and -1 = detect from the spread
 TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
 
@@ -139,6 +141,10 @@ class Preprocess:
         "unit of the per-point time field: -1 detect it from the spread of the values (default); 0 s, 1 ms, 2 us, "
         "3 ns force it (the reference's codes; a forced unit the values contradict is warned about once)",
         _range(-1, 3)))
+    livox_tag_filter: str = field(default="noise", metadata=_meta(
+        "Livox clouds: noise drops the points whose tag flags them as noise (spatial or intensity, any "
+        "confidence), fastlio keeps returns 0 and 1 only (FAST-LIO), none keeps all; dropped points are counted",
+        _choice(TAG_FILTERS)))
 
 
 @dataclass
@@ -200,6 +206,10 @@ class CovIncremental:
 @dataclass
 class Normal:
     compute_normal: bool = field(default=True, metadata=_meta("Ring FALS normals (roughness term, plane orientation)"))
+    normal_method: str = field(default="auto", metadata=_meta(
+        "ring_fals (range image) | neighbour (3-D neighbours in the scan, for non-repetitive Livox patterns) | "
+        "auto: neighbour for Livox clouds and clouds whose rings do not keep one elevation, else ring_fals",
+        _choice(NORMAL_METHODS)))
     check_normal: bool = field(default=True, metadata=_meta("reject planes whose normal faces away from the sensor"))
 
 

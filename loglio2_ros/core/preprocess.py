@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .livox_tags import tag_keep
 from .measurements import Scan
+from .neighbour_normals import choose_normal_method, estimate_neighbour_normals
 from .ring_fals import estimate_normals
 
 logger = logging.getLogger(__name__)
@@ -102,7 +104,8 @@ def rings_from_elevation(points, n_rings, min_gap_frac=0.15):
 
 
 def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_normals=True,
-               max_range=math.inf, fals_window=3, fals_median=5) -> PreprocessedScan:
+               max_range=math.inf, fals_window=3, fals_median=5, normal_method="auto",
+               tag_filter="noise") -> PreprocessedScan:
     """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
 
     Order: drop non-finite points (and non-finite times) -> Ring FALS on all finite points (when
@@ -110,6 +113,9 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     offsets if the header stamp was at the scan end -> drop points closer than `blind` or farther
     than `max_range` -> keep every `point_filter_num`-th point of each ring -> sort by time.
     Points without a normal are kept (and counted); the reference drops them.
+    Livox clouds (scan.meta["tag"]) first lose the points their tags flag (`livox_tags.tag_keep`, mode
+    `tag_filter`; counted in noise_tag_points). `normal_method` auto | ring_fals | neighbour
+    (`neighbour_normals.choose_normal_method`: auto takes neighbour normals where the rings have no structure).
     """
     pts = np.ascontiguousarray(scan.points, dtype=np.float64)
     if pts.size == 0:
@@ -130,7 +136,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     n = pts.shape[0]
     counters = {"input_points": n, "nan_points": 0, "bad_ring_points": 0, "blind_points": 0,
                 "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "kept": 0,
-                "derived_rings": 0, "stamp_shift": 0.0}
+                "derived_rings": 0, "stamp_shift": 0.0, "noise_tag_points": 0, "ring_fals_unstructured": 0}
 
     def _field(a, name, dtype):
         if a is None:
@@ -143,6 +149,12 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     time_ = _field(scan.time, "time", np.float64)
     ring_ = _field(scan.ring, "ring", np.int64)
     inten = _field(scan.intensity, "intensity", np.float32)
+    if scan.meta.get("tag") is not None:  # Livox: drop the points the driver tags as noise
+        keep = tag_keep(_field(scan.meta["tag"], "meta['tag']", np.uint8), tag_filter)
+        if not keep.all():
+            counters["noise_tag_points"] = int(n - np.count_nonzero(keep))
+            pts, time_, ring_, inten = (None if a is None else a[keep] for a in (pts, time_, ring_, inten))
+            n = pts.shape[0]
 
     if ring_ is None:
         ring = rings_from_elevation(pts, n_rings)
@@ -181,8 +193,15 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         _take(*args, sel, t, out_p, out_int, out_ring)
 
     if compute_normals and n > counters["nan_points"]:
-        # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
-        normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
+        method, structured = choose_normal_method(normal_method, scan.meta.get("lidar_type"), pts, ring, n_rings)
+        if method == "neighbour":
+            normals = estimate_neighbour_normals(pts, select=sel)
+        else:  # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
+            if structured is False:
+                counters["ring_fals_unstructured"] = 1
+                _warn_once("ring_fals_unstructured", "normal.normal_method ring_fals on a cloud whose rings do not "
+                           "keep one elevation (a non-repetitive pattern): its normals are wrong; use auto or neighbour")
+            normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
     else:
         normals = np.full((n_sel, 3), np.nan)
     counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))
