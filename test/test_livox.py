@@ -317,3 +317,28 @@ def test_cli_sim_writes_livox_custom_msg(tmp_path):
     with open_bag(tmp_path / "bag") as r:
         assert r.topics()["/livox/lidar"] == "livox_ros_driver2/msg/CustomMsg"
     assert "lidar_type: 1" in (tmp_path / "params.yaml").read_text()
+
+
+# ------------------------------------------------------------------------------------------- end to end
+@pytest.fixture(scope="module")
+def ate_runs():
+    """ATE of short recordings of each scene with each sensor's default configuration (6 s, 2 s of them at rest)."""
+    from loglio2_ros.bench.livox import run_one
+
+    return {(scene, lidar): run_one(scene, lidar, 6.0, 0) for scene in ("street", "indoor")
+            for lidar in ("hdl32", "avia", "mid360")}
+
+
+# ~2x the measured 6 s ATE (street: hdl32 1.5, Avia 3.6, Mid-360 1.9 mm; indoor: hdl32 1.8, Avia 9.5, Mid-360 1.5 mm)
+ATE_BOUND_M = {("street", "avia"): 0.0075, ("street", "mid360"): 0.004, ("indoor", "avia"): 0.019,
+               ("indoor", "mid360"): 0.003}
+
+
+@pytest.mark.parametrize("scene, lidar", list(ATE_BOUND_M))
+def test_livox_ate_against_the_32_beam_twin(ate_runs, scene, lidar):
+    r, twin = ate_runs[scene, lidar], ate_runs[scene, "hdl32"]
+    print(f"{scene}/{lidar}: ATE {r['ate_m'] * 1e3:.2f} mm, hdl32 {twin['ate_m'] * 1e3:.2f} mm, "
+          f"{r['ms_mean']:.1f} ms/scan (hdl32 {twin['ms_mean']:.1f})")
+    assert r["scans"] == 60 and r["ate_m"] < ATE_BOUND_M[scene, lidar]
+    if lidar == "mid360":  # the 360 deg Livox matches the spinning twin; the 70 deg Avia does not indoors
+        assert r["ate_m"] < 2.0 * twin["ate_m"]

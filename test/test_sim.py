@@ -189,6 +189,8 @@ def test_floor_residual_follows_range_bearing_incidence_model(kappa):
 
 def test_beam_directions_and_fields():
     for name, model in LIDAR_MODELS.items():
+        if model.layout == "livox":  # non-repetitive patterns: test_livox.py
+            continue
         rec = generate("indoor", 4, 0.2, lidar=name, noise=False)
         assert len(rec.scans) == 2
         period = 1.0 / model.rate_hz
@@ -236,7 +238,8 @@ def test_every_scene_and_lidar_generates(scene):
         n_rays = model.n_rings * model.n_cols
         for s in rec.scans:
             assert np.isfinite(s.points).all() and s.intensity.dtype == np.float32
-            assert 0.3 * n_rays < len(s) < n_rays
+            # the Mid-360 looks up to 52 deg: most of its rays leave an open campus
+            assert (0.2 if model.layout == "livox" else 0.3) * n_rays < len(s) < n_rays
         assert len(rec.imu) == 41 and rec.gt[1].shape == (41, 3) and rec.gt[2].shape == (41, 4)
         R_LI, t_LI = rec.extrinsic
         np.testing.assert_allclose(np.array(rec.params["mapping.extrinsic_R"]).reshape(3, 3), R_LI)

@@ -597,7 +597,7 @@ class BagReader:
                         (float(st.sec) + float(st.nanosec) * 1e-9, np.array([av.x, av.y, av.z]), np.array([la.x, la.y, la.z])),
                     )
             except PointCloudError as err:
-                self._skip("bad %s at %d ns skipped: %s", lidar_msg, t_ns, err)
+                self._skip("bad %s at %d ns skipped: %s", lidar_msg.rsplit("/", 1)[-1], t_ns, err)
                 continue
             except Exception as err:  # noqa: BLE001 - corrupt payload
                 self._skip("unreadable %s message at %d ns skipped: %s", topic, t_ns, _one_line(err))
