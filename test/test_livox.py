@@ -289,7 +289,8 @@ class _FakeNode:
         return object()
 
 
-def test_topic_watch_names_the_type_and_the_xfer_format_alternative():
+def test_topic_watch_names_the_type_and_the_xfer_format_alternative(monkeypatch):
+    from loglio2_ros.ros import livox as livox_node
     from loglio2_ros.ros.livox import LivoxTopicWatch, custom_bytes_to_scan
 
     node = _FakeNode({})
@@ -299,6 +300,13 @@ def test_topic_watch_names_the_type_and_the_xfer_format_alternative():
     assert w.check() == "unavailable" and w.check() == "unavailable"  # once
     assert len(node.errors) == 1 and "livox_ros_driver2/msg/CustomMsg" in node.errors[0]
     assert "xfer_format: 0" in node.errors[0] and not node.subs
+    class CustomMsg:  # stands in for the driver's rclpy class
+        pass
+
+    monkeypatch.setattr(livox_node, "custom_msg_class", lambda t: CustomMsg)
+    n1 = _FakeNode({"/livox/lidar": ["livox_ros_driver2/msg/CustomMsg"]})
+    assert LivoxTopicWatch(n1, "/livox/lidar", print, "qos").check() == "custom"
+    assert n1.subs == [((CustomMsg, "/livox/lidar", print, "qos"), {"raw": True})] and not n1.errors
     for types, state in ((["sensor_msgs/msg/PointCloud2"], "pointcloud2"), (["std_msgs/msg/String"], "wrong_type")):
         n2 = _FakeNode({"/livox/lidar": types})
         assert LivoxTopicWatch(n2, "/livox/lidar", lambda m: None, None).check() == state

@@ -20,8 +20,6 @@ TAG_RETURN_1 = 0x10        # bits 4-5 = 01: first return of a target
 TAG_SPATIAL_NOISE = 0x01   # bits 0-1 = 01: high-confidence noise by spatial position
 TAG_INTENSITY_NOISE = 0x04  # bits 2-3 = 01: noise by intensity (dust, rain, fog)
 
-CUSTOM_MSG_ROS2 = "livox_ros_driver2/msg/CustomMsg"
-CUSTOM_MSG_ROS1 = "livox_ros_driver/msg/CustomMsg"
 LIVOX_FORMATS = ("pointcloud2", "custom")
 
 
@@ -115,7 +113,9 @@ MODELS = {
 # ---------------------------------------------------------------------------------------------
 def custom_msgtype(storage: str) -> str:
     """The CustomMsg type a Livox bag of this storage carries (ROS 1: livox_ros_driver, ROS 2: driver2)."""
-    return CUSTOM_MSG_ROS1 if storage == "ros1" else CUSTOM_MSG_ROS2
+    from ..io.livox import CUSTOM_MSG_TYPES  # (livox_ros_driver2, livox_ros_driver)
+
+    return CUSTOM_MSG_TYPES[1] if storage == "ros1" else CUSTOM_MSG_TYPES[0]
 
 
 def livox_cdr(scan, fmt: str, frame_id: str) -> bytes:
