@@ -23,6 +23,8 @@ LIDAR_TYPES = ("auto", "livox", "velodyne", "ouster", "hesai", "generic")
 LIDAR_TYPE_CODES = {1: "livox", 2: "velodyne", 3: "ouster", 4: "hesai", 5: "generic", 0: "auto"}
 MODES = ("loglio2", "log2i", "pvlio")
 RING_RECOVERY = ("auto", "elevation")
+NORMAL_METHODS = ("auto", "ring_fals", "neighbour")  # normal.normal_method
+TAG_FILTERS = ("noise", "fastlio", "none")  # preprocess.livox_tag_filter
 # preprocess.timestamp_unit: the reference's codes (preprocess.h SEC, MS, US, NS) and -1 = detect from the spread
 TIME_UNIT_CODES = {-1: "auto", 0: "s", 1: "ms", 2: "us", 3: "ns"}
 
@@ -189,6 +191,10 @@ class Preprocess:
         "rings of a cloud without a ring field: auto (from the point order when the cloud is organised in rows of "
         "beams or ordered laser by laser, else by clustering the elevations), elevation (always by clustering)",
         _choice(RING_RECOVERY)))
+    livox_tag_filter: str = field(default="noise", metadata=_meta(
+        "Livox clouds: noise drops the points whose tag flags them as noise (spatial or intensity, any "
+        "confidence), fastlio keeps returns 0 and 1 only (FAST-LIO), none keeps all; dropped points are counted",
+        _choice(TAG_FILTERS)))
 
 
 @dataclass
@@ -250,6 +256,10 @@ class CovIncremental:
 @dataclass
 class Normal:
     compute_normal: bool = field(default=True, metadata=_meta("Ring FALS normals (roughness term, plane orientation)"))
+    normal_method: str = field(default="auto", metadata=_meta(
+        "ring_fals (range image) | neighbour (3-D neighbours in the scan, for non-repetitive Livox patterns) | "
+        "auto: neighbour for Livox clouds and clouds whose rings do not keep one elevation, else ring_fals",
+        _choice(NORMAL_METHODS)))
     check_normal: bool = field(default=True, metadata=_meta("reject planes whose normal faces away from the sensor"))
 
 

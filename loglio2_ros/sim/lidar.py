@@ -15,11 +15,12 @@ random depth inside them (exponential free path), so their returns are scattered
 Layouts live in the table `MODELS` (name -> LidarModel); `register(model)` adds one. A model
 gives its beams through `beam_directions(model)` (a (columns, lasers) grid, one firing instant
 per column); a pattern that is not a fixed spinning grid overrides `LidarModel.directions(k)` and
-`LidarModel.column_offsets()` in a subclass and registers that.
+`LidarModel.column_offsets()` in a subclass and registers that (`livox.py`: Avia, Mid-360), and
+`LidarModel.driver_output(sw, rng)` when its driver adds returns or per-point fields to the cast sweep.
 """
 import dataclasses
-import functools
 from dataclasses import dataclass
+import functools
 import logging
 
 import numpy as np
@@ -46,6 +47,7 @@ class LidarModel:
     topic: str = "/velodyne_points"
     order: str = "column"             # point order: "column" (column by column) | "ring" (laser by laser)
     elevation_table: tuple = None     # per-laser elevations (deg, ascending) of unevenly spaced heads
+    imu_in_g: bool = False            # the sensor's built-in IMU reports acceleration in g
 
     def elevations(self):
         """Laser elevations (rad), ring 0 the lowest: the table, else evenly spaced from min to max."""
@@ -63,6 +65,12 @@ class LidarModel:
 
     def with_cols(self, n_cols):
         return dataclasses.replace(self, n_cols=int(n_cols))
+
+    def driver_output(self, sw, rng):
+        """What the sensor's driver reports of the cast sweep `sw` (`simulate_sweep`'s dict): a spinning head
+        reports the returns as cast. A subclass may add returns and per-point fields (Livox: noise returns
+        and the `tag` field)."""
+        return sw
 
 
 def _hdl64_elevations():
@@ -450,3 +458,6 @@ def simulate_sweep(model: LidarModel, scene_arrays, origins, rots, noise: LidarN
     inten = (255.0 * refl[prim] * (0.25 + 0.75 * out_c.ravel()[m])).astype(np.float32)
     return dict(points=pts, ring=rings.ravel()[m].astype(np.int16), col=cols.ravel()[m].astype(np.int64),
                 intensity=inten, prim=prim, counters=counters)
+
+
+from . import livox as _livox  # noqa: E402,F401  (registers the Livox models, which build on LidarModel)

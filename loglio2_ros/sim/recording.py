@@ -182,6 +182,7 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
     drop_fields = tuple(drop_fields)
     _check_options(drop_fields, imu_grade, lidar_noise_scale, imu_noise_scale, range_noise_slope, dropout,
                    time_offset, dynamic_objects)
+    imu_in_g = bool(imu_in_g) or model.imu_in_g
     r_traj, r_scene, r_imu, r_lidar, r_dyn, r_veg, r_depth = _rngs(scene, seed, 7)
     lnoise_nom = lidar_noise or LidarNoise()
     inoise_nom = imu_noise or ImuNoise.grade(imu_grade)
@@ -247,15 +248,20 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
         t0 = time.perf_counter()
         sw = simulate_sweep(model, arrays, p_WL, R_WL, lnoise, r_lidar, model.directions(k), t_col=tc,
                             veg_rng=r_depth)
+        sw = model.driver_output(sw, r_lidar)
         t_cast += time.perf_counter() - t0
-        for key in totals:
-            totals[key] += sw["counters"][key]
-        n_dynamic_pts += int(moving[sw["prim"]].sum())
+        for key, v in sw["counters"].items():  # (Livox adds noise_returns)
+            totals[key] = totals.get(key, 0) + v
+        prim = sw["prim"]
+        n_dynamic_pts += int(moving[prim[prim >= 0]].sum())  # prim -1: a return of no primitive (noise)
         pts = _deskew(sw["points"], sw["col"], R_WL, p_WL) if deskewed else sw["points"]
+        scan_meta = {"counters": sw["counters"]}
+        if "tag" in sw:  # Livox: the driver's per-point tags
+            scan_meta.update(tag=sw["tag"], lidar_type="livox")
         scans.append(Scan(stamp=stamp + time_offset, points=pts,
                           intensity=sw["intensity"], ring=sw["ring"] if has_ring else None,
                           time=col_off[sw["col"]] if has_time else None, time_unit="s" if has_time else "none",
-                          frame_id=LIDAR_FRAME, meta={"counters": sw["counters"]}))
+                          frame_id=LIDAR_FRAME, meta=scan_meta))
     wall = time.perf_counter() - t_wall
     meta = {
         "scene": scene, "seed": int(seed), "duration": duration, "lidar": model.name, "n_cols": model.n_cols,
@@ -309,7 +315,7 @@ def _remove_old_bag(bag: Path) -> None:
         bag.unlink()
 
 
-def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) -> dict:
+def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False, livox_format="pointcloud2") -> dict:
     """Write out_dir/bag (ROS 2 bag dir, or bag.bag for ros1), groundtruth.tum, params.yaml (the
     sensor keys, rec.params) and truth.yaml (the generator's noise model, rec.truth, in the same
     format: a config overlay for tests about the noise model).
@@ -317,21 +323,30 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
     Messages are written in arrival order: a sweep when its last column has fired (bag time =
     true stamp + period, header stamp = scan start on the LiDAR clock), IMU samples at their
     stamps. A cloud lacking its time or ring field is written with the generic layout holding only
-    the fields it has. An existing bag is an error unless overwrite=True.
+    the fields it has. Livox sweeps are written as the driver publishes them (`livox.livox_cdr`):
+    `livox_format` pointcloud2 (xfer_format 0) or custom (CustomMsg, which needs the time and line
+    fields). An existing bag is an error unless overwrite=True.
     Returns dict(bag=Path, groundtruth=Path, params=Path, truth=Path).
     """
     from ..io.bags import BagWriter, imu_message, pointcloud_message
     from ..io.pointcloud import cloud_array
     from ..io.trajectory import write_tum
+    from .livox import LIVOX_FORMATS, custom_msgtype, livox_cdr
 
     if storage not in ("mcap", "sqlite3", "ros1"):
         raise ValueError(f"unknown storage {storage!r}; use mcap, sqlite3 or ros1")
+    if livox_format not in LIVOX_FORMATS:
+        raise ValueError(f"unknown livox_format {livox_format!r}; use {' or '.join(LIVOX_FORMATS)}")
+    layout = rec.meta.get("layout", "velodyne")
+    custom = layout == "livox" and livox_format == "custom"
+    if custom and any(s.ring is None or s.time is None for s in rec.scans):
+        raise ValueError("a Livox CustomMsg carries every point's offset_time and line: write clouds without "
+                         "time or ring (drop_fields, deskewed) with livox_format pointcloud2")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bag = out / ("bag.bag" if storage == "ros1" else "bag")
     if overwrite:
         _remove_old_bag(bag)
-    layout = rec.meta.get("layout", "velodyne")
     lid_topic = rec.params["common.lid_topic"]
     imu_topic = rec.params["common.imu_topic"]
     period = 1.0 / float(rec.params["preprocess.scan_rate"])
@@ -341,16 +356,19 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False) ->
     events.sort()
     with BagWriter(bag, storage=storage) as w:
         w.add_topic(imu_topic, "sensor_msgs/msg/Imu")
-        w.add_topic(lid_topic, "sensor_msgs/msg/PointCloud2")
+        w.add_topic(lid_topic, custom_msgtype(storage) if custom else "sensor_msgs/msg/PointCloud2")
         for t_arr, kind, i in events:
             t_ns = int(round(t_arr * 1e9))
             if kind == 1:
                 w.write(imu_topic, t_ns, imu_message(rec.imu.t[i], rec.imu.gyro[i], rec.imu.acc[i], frame_id=IMU_FRAME))
             else:
                 s = rec.scans[i]
-                lay = layout if s.ring is not None and s.time is not None else "generic"
-                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time, layout=lay,
-                                  stamp=s.stamp)   # absolute-time layouts (livox, hesai) need the stamp
+                full = s.ring is not None and s.time is not None
+                if layout == "livox" and full:
+                    w.write_raw(lid_topic, t_ns, livox_cdr(s, livox_format, LIDAR_FRAME))
+                    continue
+                arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time,
+                                  layout=layout if full else "generic", stamp=s.stamp)
                 w.write(lid_topic, t_ns, pointcloud_message(arr, s.stamp, frame_id=LIDAR_FRAME))
     gt_path = out / "groundtruth.tum"
     write_tum(gt_path, *rec.gt)
@@ -373,12 +391,13 @@ def run_cli(args) -> int:
     try:
         rec = generate(args.scene, seed=args.seed, duration=args.duration, lidar=getattr(args, "lidar", "hdl32"),
                        imu_in_g=bool(getattr(args, "imu_in_g", False)), **variations)
+        t_gen = time.perf_counter() - t0
+        paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"),
+                                overwrite=bool(getattr(args, "overwrite", False)),
+                                livox_format=getattr(args, "livox_format", "pointcloud2"))
     except ValueError as e:
         print(f"loglio2 sim: {e}", file=sys.stderr)
         return 2
-    t_gen = time.perf_counter() - t0
-    paths = write_recording(rec, args.out, storage=getattr(args, "format", "mcap"),
-                            overwrite=bool(getattr(args, "overwrite", False)))
     wall = time.perf_counter() - t0
     m = rec.meta
     pts = np.array([len(s) for s in rec.scans])
