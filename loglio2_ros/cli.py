@@ -20,6 +20,7 @@ EXAMPLES = """examples:
   loglio2 bench lufa --plot lufa.png             the paper's LUFA simulation (Fig. 5, 6)
   loglio2 bench pipeline --json pipeline.json    per-stage timing
   loglio2 bench peers                            KISS-ICP, RKO-LIO, GenZ-LIO side by side (pip install '.[bench]')
+  loglio2 bench livox --duration 10              Livox Avia / Mid-360 against the 32-beam twin
 """
 
 SCENES = ("street", "indoor", "campus", "tunnel")
@@ -152,6 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--n-cols", dest="n_cols", type=int, help="LiDAR columns (fewer: faster)")
     b.add_argument("--det-range", dest="det_range", type=float, help="override mapping.det_range")
     b.add_argument("--no-progress", dest="no_progress", action="store_true")
+    b = bsub.add_parser("livox", help="Livox Avia / Mid-360 against the 32-beam twin: ATE, ms per scan")
+    b.add_argument("--json")
+    b.add_argument("--scenes", default="street,indoor")
+    b.add_argument("--lidars", default="avia,mid360,hdl32", help="comma list of avia, mid360, hdl32")
+    b.add_argument("--duration", type=float, default=10.0)
+    b.add_argument("--seed", type=int, default=0)
     return parser
 
 

@@ -5,8 +5,8 @@ with that sensor's default configuration (config/livox_avia.yaml, config/mid360.
 only the topics and the LiDAR-IMU extrinsic (the mounting) come from the recording. Prints one row per
 run, the Livox / hdl32 ATE ratio per scene, and writes JSON with --json.
 
-    python bench/bench_livox.py [--scenes street,indoor] [--lidars avia,mid360,hdl32] [--duration 10]
-                                [--seed 0] [--json FILE]     (= python -m loglio2_ros.bench.livox ...)
+    loglio2 bench livox [--scenes street,indoor] [--lidars avia,mid360,hdl32] [--duration 10] [--seed 0]
+                        [--json FILE]     (= python -m loglio2_ros.bench.livox ...)
 
 ms per scan is the pipeline's own `total` timing (mean, p95) after the first scan; the sensor's 10 Hz
 gives a 100 ms budget. On a shared machine the wall times include other processes' load; CPU ms per scan
@@ -43,18 +43,18 @@ def run_one(scene: str, lidar: str, duration: float, seed: int) -> dict:
     c = pipeline.summary()["counters"]
     return {"scene": scene, "lidar": lidar, "seed": seed, "duration_s": duration, "scans": len(results),
             "ate_m": float(ate_of(results, rec.gt)["ate_rmse_m"]), "ms_mean": float(total.mean()),
-            "ms_p95": float(np.percentile(total, 95)), "cpu_ms_per_scan": cpu_ms, "points_per_scan": float(np.mean([len(s) for s in rec.scans])),
+            "ms_p95": float(np.percentile(total, 95)), "cpu_ms_per_scan": cpu_ms,
+            "points_per_scan": float(np.mean([len(s) for s in rec.scans])),
             "no_normal_points": int(c.get("no_normal_points", 0))}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="street,indoor")
-    ap.add_argument("--lidars", default="avia,mid360,hdl32")
-    ap.add_argument("--duration", type=float, default=10.0)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json")
-    a = ap.parse_args(argv)
+def run_cli(a) -> int:
+    """`loglio2 bench livox`: every scene x LiDAR, a row each and the ATE ratios to the hdl32 twin, JSON to
+    `a.json`; exit 2 and one line on an unknown LiDAR."""
+    bad = [x for x in a.lidars.split(",") if x not in CONFIGS]
+    if bad:
+        print(f"loglio2 bench livox: --lidars {','.join(bad)}: choose from {', '.join(CONFIGS)}", file=sys.stderr)
+        return 2
     rows = []
     print(f"{'scene':8s} {'lidar':7s} {'ATE mm':>8s} {'ms mean':>8s} {'ms p95':>8s} {'CPU ms':>8s} {'pts/scan':>9s}")
     for scene in a.scenes.split(","):
@@ -76,6 +76,16 @@ def main(argv=None) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"runs": rows, "ate_ratio_vs_hdl32": ratios}, indent=2))
     return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m loglio2_ros.bench.livox", description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", default="street,indoor")
+    ap.add_argument("--lidars", default="avia,mid360,hdl32")
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json")
+    return run_cli(ap.parse_args(argv))
 
 
 if __name__ == "__main__":
