@@ -327,6 +327,87 @@ def test_cli_sim_writes_livox_custom_msg(tmp_path):
     assert "lidar_type: 1" in (tmp_path / "params.yaml").read_text()
 
 
+def test_cli_bench_livox_refuses_an_unknown_lidar(capsys):
+    from loglio2_ros.cli import main
+
+    assert main(["bench", "livox", "--lidars", "avia,hdl64", "--duration", "1"]) == 2
+    assert "hdl64" in capsys.readouterr().err
+
+
+def test_custom_msg_needs_time_and_line_fields_and_deskewed_livox_is_written_generic(tmp_path):
+    from loglio2_ros.io.bags import open_bag
+    from loglio2_ros.sim import generate, write_recording
+
+    rec = generate("indoor", 0, 0.2, lidar="avia", n_cols=400, deskewed=True)
+    assert all(s.time is None and "tag" in s.meta for s in rec.scans)
+    with pytest.raises(ValueError, match="offset_time and line"):
+        write_recording(rec, tmp_path / "c", livox_format="custom")
+    paths = write_recording(rec, tmp_path / "p")
+    with open_bag(paths["bag"]) as r:
+        scans = [s for kind, s in r.records("/livox/lidar", "/imu/data") if kind == "scan"]
+    assert len(scans) == 2 and scans[0].time is None and len(scans[0]) == len(rec.scans[0])
+
+
+def test_no_times_from_the_azimuth_for_a_livox_cloud():
+    """A Livox cloud without its time field keeps none: its pattern is no sweep to read times from."""
+    from loglio2_ros.sim import generate
+
+    s = generate("indoor", 0, 0.1, lidar="mid360", noise=False).scans[0]
+    bare = Scan(s.stamp, s.points, ring=s.ring, meta={"tag": s.meta["tag"], "lidar_type": "livox"})
+    pre = preprocess(bare, 0.1, 1, 4, 1800)
+    assert not pre.has_time and pre.counters["derived_times"] == 0 and pre.counters["no_time_scans"] == 1
+    assert np.all(pre.times == 0.0) and len(pre) + pre.counters["noise_tag_points"] == len(s)
+
+
+def test_node_reads_custom_msg_bytes_and_names_an_unreadable_topic_once(ros_context, monkeypatch):
+    """OdomNode: raw CustomMsg bytes become Livox scans (bad bytes are counted); a CustomMsg topic whose
+    package is missing gets LivoxTopicWatch's one error and no no-data warning besides."""
+    from rclpy.parameter import Parameter
+
+    from loglio2_ros.ros import odom_node
+
+    logged = []
+
+    class _Log:
+        def __init__(self, real):
+            self.real = real
+
+        def warning(self, msg, *a, **k):
+            logged.append(("warning", msg))
+
+        def error(self, msg, *a, **k):
+            logged.append(("error", msg))
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    real = odom_node.OdomNode.get_logger
+    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real(self)))
+    monkeypatch.setattr(odom_node.OdomNode, "get_topic_names_and_types",
+                        lambda self: [("/livox/lidar", ["livox_ros_driver2/msg/CustomMsg"])])
+    monkeypatch.setattr(odom_node.OdomNode, "_run", lambda self: None)  # no worker: the scans stay queued
+    node = odom_node.OdomNode(context=ros_context[0], parameter_overrides=[
+        Parameter("common.lid_topic", value="/livox/lidar"), Parameter("publish.no_data_timeout", value=0.3)])
+    try:
+        pts, off, refl, tag, line = _points(40)
+        node._on_cloud(encode_custom_cdr(T0_NS, off, pts, refl, tag, line, "livox_frame"))
+        node._on_cloud(b"\x00\x01\x00\x00 not a CustomMsg")
+        assert len(node._scans) == 1 and node._scans[0].meta["lidar_type"] == "livox" and len(node._scans[0]) == 40
+        assert node.counters["cloud_errors"] == 1 and any("CustomMsg rejected" in m for _, m in logged)
+        node.watchdog.start -= 1.0  # both topics silent for longer than the timeout
+        node.watchdog.last["/livox/lidar"] = None
+        node._on_diagnostics_timer()
+        node._on_livox_timer()
+        assert node.livox_watch.state == "unavailable"
+        errors = [m for k, m in logged if k == "error"]
+        silent = [m for k, m in logged if "no message on" in m]
+        assert len(errors) == 1 and "xfer_format: 0" in errors[0]
+        assert len(silent) == 1 and "/handsfree/imu" in silent[0]
+        assert "no data on /livox/lidar" in node.diagnostics_msg().status[0].message
+    finally:
+        node.destroy_node()
+
+
 # ------------------------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def ate_runs():

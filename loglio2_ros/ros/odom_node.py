@@ -1,15 +1,17 @@
 """The ROS 2 node `loglio2_odom` (`ros2 run loglio2_ros odom_node`): LOG-LIO2 (paper §VI) on live topics.
 
-Callbacks only convert and buffer (PointCloud2 -> Scan, Imu -> (t, gyro, acc)); a worker thread owns the
-`Pipeline` and publishes, on topics relative to the node's namespace (FAST-LIO's names): `Odometry`, `path`,
-`cloud_registered`, `cloud_registered_body`, `planes`, `Laser_map`; TF odom -> base (`ros/frames.py`; the
-`odom_tf` topics without tf2_ros); `/diagnostics`; the `map_save` service (std_srvs/Trigger). The numba kernels
-are nogil, so the executor keeps receiving while a scan is processed. The scan queue is bounded
-(`publish.scan_queue_size`): the oldest scan is dropped and counted.
+Callbacks only convert and buffer (PointCloud2 or Livox CustomMsg -> Scan, Imu -> (t, gyro, acc)); a worker
+thread owns the `Pipeline` and publishes, on topics relative to the node's namespace (FAST-LIO's names):
+`Odometry`, `path`, `cloud_registered`, `cloud_registered_body`, `planes`, `Laser_map`; TF odom -> base
+(`ros/frames.py`; the `odom_tf` topics without tf2_ros); `/diagnostics`; the `map_save` service
+(std_srvs/Trigger). The numba kernels are nogil, so the executor keeps receiving while a scan is processed.
+The scan queue is bounded (`publish.scan_queue_size`): the oldest scan is dropped and counted.
 
 Nothing a sensor sends can kill the node: every failure is caught, counted in `node.counters`, logged
 (throttled), and the node keeps publishing. A subscribed topic silent for `publish.no_data_timeout` s is
-warned about with the publishers the graph shows on it.
+warned about with the publishers the graph shows on it. A LiDAR topic that carries a Livox CustomMsg is
+subscribed to raw (`ros/livox.py`, checked every second until a publisher shows the type), or, when the
+driver's package is not importable, named once in an error that replaces the no-data warning.
 
 Stopping: `stop()` asks the worker to finish the scan in progress (its results are still published) and joins
 it once, bounded; a second call does not wait again. The worker is a daemon thread, so a process can exit
@@ -50,6 +52,7 @@ from loglio2_ros.core.config import (REFERENCE_ALIASES, Config, ConfigError, par
 from loglio2_ros.ros import diagnostics as diag
 from loglio2_ros.ros import frames
 from loglio2_ros.ros import messages as conv
+from loglio2_ros.ros.livox import LivoxTopicWatch, custom_bytes_to_scan
 from loglio2_ros.io.pcd import write_pcd
 from loglio2_ros.ros.markers import marker_id as mk_id
 
@@ -262,6 +265,9 @@ class OdomNode(Node):
                                                   qos_overriding_options=qos_opts)
         self.sub_imu = self.create_subscription(Imu, cfg.common.imu_topic, self._on_imu, copy.copy(IMU_QOS),
                                                 qos_overriding_options=qos_opts)
+        # a Livox CustomMsg on the LiDAR topic: subscribed to raw once a publisher shows its type
+        self.livox_watch = LivoxTopicWatch(self, self.sub_cloud.topic_name, self._on_cloud, copy.copy(CLOUD_QOS))
+        self._livox_timer = self.create_timer(1.0, self._on_livox_timer)
         self._check_qos_overrides()
         self.watchdog = diag.Watchdog((self.sub_cloud.topic_name, self.sub_imu.topic_name), time.monotonic())
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -381,22 +387,34 @@ class OdomNode(Node):
             self.counters[key] += n
             self._lock.notify_all()
 
+    def _on_livox_timer(self) -> None:
+        if not self._destroyed and self.livox_watch.check() != "waiting":
+            self._livox_timer.cancel()
+
     def _on_cloud(self, msg) -> None:
+        """A PointCloud2, or the serialised bytes of a Livox CustomMsg (LivoxTopicWatch's raw subscription)."""
         self._count("clouds_received")
         self.watchdog.seen(self.sub_cloud.topic_name, time.monotonic())
-        if not self._cloud_frame_checked:
+        raw = isinstance(msg, (bytes, bytearray, memoryview))
+        if not raw and not self._cloud_frame_checked:
             self._check_cloud_frame(msg.header.frame_id)
         try:
-            from loglio2_ros.io.pointcloud import pointcloud2_to_scan
+            if raw:
+                scan = custom_bytes_to_scan(msg, time_offset=self.config.common.lidar_time_offset)
+            else:
+                from loglio2_ros.io.pointcloud import pointcloud2_to_scan
 
-            scan = pointcloud2_to_scan(msg, time_offset=self.config.common.lidar_time_offset,
-                                       lidar_type=self.config.preprocess.lidar_type, time_unit=self.config.time_unit)
+                scan = pointcloud2_to_scan(msg, time_offset=self.config.common.lidar_time_offset,
+                                           lidar_type=self.config.preprocess.lidar_type,
+                                           time_unit=self.config.time_unit)
         except Exception as e:  # noqa: BLE001 - bad input must never kill the node
             self._count("cloud_errors")
-            self.get_logger().warning(f"PointCloud2 rejected ({type(e).__name__}: {e}); "
+            self.get_logger().warning(f"{'CustomMsg' if raw else 'PointCloud2'} rejected ({type(e).__name__}: {e}); "
                                       f"{self.counters['cloud_errors']} so far",
                                       throttle_duration_sec=ERROR_LOG_PERIOD_S)
             return
+        if raw and not self._cloud_frame_checked:
+            self._check_cloud_frame(scan.frame_id)
         with self._lock:
             if len(self._scans) >= self.config.publish.scan_queue_size:
                 self._scans.popleft()
@@ -655,7 +673,11 @@ class OdomNode(Node):
             return
         now = time.monotonic()
         for topic in self.watchdog.to_warn(now, self.config.publish.no_data_timeout):
-            expected = "sensor_msgs/msg/PointCloud2" if topic == self.sub_cloud.topic_name else "sensor_msgs/msg/Imu"
+            expected = "sensor_msgs/msg/Imu"
+            if topic == self.sub_cloud.topic_name:
+                if self.livox_watch.check() == "unavailable":
+                    continue  # LivoxTopicWatch named the CustomMsg type and the ways out, once
+                expected = self.livox_watch.msgtype
             self._count("no_data_warnings")
             self.get_logger().warning(
                 f"no message on {topic} ({expected}, best effort) for {self.config.publish.no_data_timeout:.1f} s; "
