@@ -34,7 +34,8 @@ class _TableModel(sim_lidar.LidarModel):
 
 
 def _hdl64(layout, duration):
-    model = _TableModel("hdl64-uneven", 64, -24.9, 2.0, 2000, table=tuple(HDL64_EL), max_range=120.0, layout=layout)
+    model = _TableModel("hdl64-uneven", 64, -24.9, 2.0, 2000, table=tuple(HDL64_EL), max_range=120.0, layout=layout,
+                        order="ring" if layout == "ouster" else "column")  # the ouster driver: laser by laser
     mp = pytest.MonkeyPatch()
     mp.setitem(sim_lidar.MODELS, "hdl64-uneven", model)
     try:
