@@ -19,8 +19,8 @@ per column); a pattern that is not a fixed spinning grid overrides `LidarModel.d
 `LidarModel.driver_output(sw, rng)` when its driver adds returns or per-point fields to the cast sweep.
 """
 import dataclasses
-from dataclasses import dataclass
 import functools
+from dataclasses import dataclass
 import logging
 
 import numpy as np

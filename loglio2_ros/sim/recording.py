@@ -166,7 +166,8 @@ def generate(scene, seed, duration, lidar="hdl32", imu_rate=200.0, imu_in_g=Fals
     leaves those fields out of the clouds; deskewed=True writes clouds motion-compensated to the
     scan stamp's pose, without a time field. time_offset shifts the LiDAR stamps against the IMU
     clock (ground truth stays on the IMU clock). dynamic_objects cars/pedestrians move through the
-    scene; vegetation adds bushes and tree crowns with scattered returns.
+    scene; vegetation adds bushes and tree crowns with scattered returns. The IMU reports g when
+    imu_in_g or when the LiDAR's built-in IMU does (model.imu_in_g: Mid-360).
     The params carry only what a user knows of the sensors; rec.truth the generator's noise model
     (nominal even when noise=False, so a filter given it has non-zero variances).
     """
@@ -368,7 +369,7 @@ def write_recording(rec: Recording, out_dir, storage="mcap", overwrite=False, li
                     w.write_raw(lid_topic, t_ns, livox_cdr(s, livox_format, LIDAR_FRAME))
                     continue
                 arr = cloud_array(s.points, intensity=s.intensity, ring=s.ring, time=s.time,
-                                  layout=layout if full else "generic", stamp=s.stamp)
+                                  layout=layout if full else "generic", stamp=s.stamp)  # (hesai: absolute times)
                 w.write(lid_topic, t_ns, pointcloud_message(arr, s.stamp, frame_id=LIDAR_FRAME))
     gt_path = out / "groundtruth.tum"
     write_tum(gt_path, *rec.gt)
