@@ -22,12 +22,13 @@ EXAMPLES = """examples:
   loglio2 bench peers                            DLIO, LIO-SAM, SE3-LIO, GenZ-LIO, RKO-LIO, KISS-ICP side by side
                                                  (pip install '.[bench]')
   loglio2 bench accuracy --parts matrix          scene x variation robustness matrix, ours and the peers
+  loglio2 bench livox --duration 10              Livox Avia / Mid-360 against the 32-beam twin
 """
 
 from loglio2_ros.core.config import DEFAULT_MODE, MODES
 
 SCENES = ("street", "indoor", "campus", "tunnel")
-LIDARS = ("hdl32", "vlp16", "os1-64", "hdl64", "os1-128")
+LIDARS = ("hdl32", "vlp16", "os1-64", "hdl64", "os1-128", "avia", "mid360")
 PIPELINE_COMMANDS = ("demo", "replay", "bench")  # they run the pipeline: `prepare_process` first
 PEERS = "dlio, lio-sam, se3-lio, genz-lio, rko-lio, kiss-icp"
 
@@ -92,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default="mcap")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
+    p.add_argument("--livox-format", dest="livox_format", choices=("pointcloud2", "custom"), default="pointcloud2",
+                   help="Livox LiDARs: PointCloud2 (driver xfer_format 0) or livox_ros_driver2 CustomMsg")
     _add_sim_variation_args(p)
 
     p = sub.add_parser("replay", help="run a recording through the pipeline (--offline) or through the ROS 2 node")
@@ -176,6 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--n-cols", dest="n_cols", type=int, help="LiDAR columns (fewer: faster)")
     b.add_argument("--det-range", dest="det_range", type=float, help="override mapping.det_range")
     b.add_argument("--no-progress", dest="no_progress", action="store_true")
+    b = bsub.add_parser("livox", help="Livox Avia / Mid-360 against the 32-beam twin: ATE, ms per scan")
+    b.add_argument("--json")
+    b.add_argument("--scenes", default="street,indoor")
+    b.add_argument("--lidars", default="avia,mid360,hdl32", help="comma list of avia, mid360, hdl32")
+    b.add_argument("--duration", type=float, default=10.0)
+    b.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("warmup", help="compile every numba kernel into the cache (for installers and Dockerfiles)")
     p.add_argument("--no-progress", dest="no_progress", action="store_true")

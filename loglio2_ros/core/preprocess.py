@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .livox_tags import tag_keep
 from .measurements import Scan
+from .neighbour_normals import choose_normal_method, estimate_neighbour_normals
 from .ring_fals import estimate_normals
 from .scan_layout import recover_rings, scan_angles, times_from_azimuth
 
@@ -64,17 +66,22 @@ class PreprocessedScan:
 
 def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_normals=True,
                max_range=math.inf, fals_window=3, fals_median=5, *, scan_rate=10.0, deskewed=False,
-               time_from_azimuth=True, ring_recovery="auto") -> PreprocessedScan:
+               time_from_azimuth=True, ring_recovery="auto", normal_method="auto",
+               tag_filter="noise") -> PreprocessedScan:
     """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
 
-    Order: rings from the cloud or, if absent, recovered (`scan_layout.recover_rings(ring_recovery)`) ->
-    per-point times from the cloud or, if absent (or one value for all) and `time_from_azimuth`, from the
-    azimuth at `scan_rate` (`scan_layout.times_from_azimuth`; none when `deskewed`) -> drop non-finite
+    Order: Livox clouds (scan.tag) lose the points their tags flag (`livox_tags.tag_keep`, mode
+    `tag_filter`; counted in noise_tag_points) -> rings from the cloud or, if absent, recovered
+    (`scan_layout.recover_rings(ring_recovery)`) -> per-point times from the cloud or, if absent (or one value
+    for all) and `time_from_azimuth`, from the azimuth at `scan_rate` (`scan_layout.times_from_azimuth`; none
+    when `deskewed`, none for a Livox cloud, whose pattern is no sweep) -> drop non-finite
     points (and non-finite times) -> Ring FALS on all finite points (when `compute_normals`) -> shift the
     offsets if the header stamp was at the scan end -> drop points closer than `blind` (and points exactly
     at the origin, the invalid returns of organised clouds, counted with them) or farther than `max_range`
     -> keep every `point_filter_num`-th point of each ring -> sort by time.
-    Points without a normal are kept (and counted); the reference drops them.
+    Points without a normal are kept (and counted); the reference drops them. `normal_method` auto |
+    ring_fals | neighbour (`neighbour_normals.choose_normal_method`: auto takes neighbour normals where the
+    rings have no structure).
     """
     pts = np.ascontiguousarray(scan.points, dtype=np.float64)
     if pts.size == 0:
@@ -95,7 +102,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     n = pts.shape[0]
     counters = {"input_points": n, "nan_points": 0, "bad_ring_points": 0, "blind_points": 0,
                 "far_points": 0, "filtered_points": 0, "no_normal_points": 0, "normal_points": 0, "kept": 0,
-                "derived_rings": 0, "derived_times": 0, "no_time_scans": 0, "stamp_shift": 0.0}
+                "derived_rings": 0, "derived_times": 0, "no_time_scans": 0, "stamp_shift": 0.0,
+                "noise_tag_points": 0, "ring_fals_unstructured": 0}
 
     def _field(a, name, dtype):
         if a is None:
@@ -108,11 +116,20 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     time_ = _field(scan.time, "time", np.float64)
     ring_ = _field(scan.ring, "ring", np.int64)
     inten = _field(scan.intensity, "intensity", np.float32)
+    if scan.tag is not None:  # Livox: drop the points the driver tags as noise
+        keep = tag_keep(_field(scan.tag, "tag", np.uint8), tag_filter)
+        if not keep.all():
+            counters["noise_tag_points"] = int(n - np.count_nonzero(keep))
+            pts, time_, ring_, inten = (None if a is None else a[keep] for a in (pts, time_, ring_, inten))
+            n = pts.shape[0]
 
     if time_ is not None and time_from_azimuth and not deskewed and n > 1 and _constant(time_):
         _warn_once("constant_time", "the cloud's time field holds one value for every point: treated as absent")
         time_ = None
-    need_time = time_ is None and time_from_azimuth and not deskewed and n > 0
+    sweep = scan.lidar_type != "livox"  # a Livox pattern is no sweep: no times from the azimuth
+    need_time = time_ is None and time_from_azimuth and not deskewed and n > 0 and sweep
+    if time_ is None and not sweep and not deskewed:
+        _warn_once("livox_no_time", "Livox cloud without a time field: no per-point times")
     angles = scan_angles(pts) if (ring_ is None or need_time) else None  # shared by both recoveries
     if ring_ is None:
         ring, how = recover_rings(pts, n_rings, ring_recovery, angles=angles)
@@ -168,8 +185,15 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
         _take(*args, sel, t, out_p, out_int, out_ring)
 
     if compute_normals and n > counters["nan_points"]:
-        # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
-        normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
+        method, structured = choose_normal_method(normal_method, scan.lidar_type, pts, ring, n_rings)
+        if method == "neighbour":
+            normals = estimate_neighbour_normals(pts, select=sel)
+        else:  # Ring FALS on every finite raw point (ring -1 rows are left out of the image)
+            if structured is False:
+                counters["ring_fals_unstructured"] = 1
+                _warn_once("ring_fals_unstructured", "normal.normal_method ring_fals on a cloud whose rings do not "
+                           "keep one elevation (a non-repetitive pattern): its normals are wrong; use auto or neighbour")
+            normals = estimate_normals(pts, ring, n_rings, n_cols, window=fals_window, median=fals_median, select=sel)
     else:
         normals = np.full((n_sel, 3), np.nan)
     counters["no_normal_points"] = int(np.count_nonzero(~np.isfinite(normals[:, 0])))

@@ -212,11 +212,12 @@ def _guess_type(names: tuple) -> str:
     return "generic"
 
 
-def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
+def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str], absolute: Optional[bool] = None):
     """Per-point offsets (s) and the shift of the scan start relative to the header stamp.
 
-    Returns (offsets f64, start_shift_s, unit, read): read holds `Scan` fields (time_field_unit,
-    time_unit_detected, time_reference, time_invalid). Offsets are >= 0 when any is finite.
+    `absolute`: True when the field is documented as a clock stamp (Livox `timestamp`), None to judge it
+    from the values. Returns (offsets f64, start_shift_s, unit, read): read holds `Scan` fields
+    (time_field_unit, time_unit_detected, time_reference, time_invalid). Offsets are >= 0 when any is finite.
     """
     vals = raw.astype(np.float64)
     finite = np.isfinite(vals)
@@ -225,27 +226,28 @@ def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
     fv = vals if finite.all() else vals[finite]
     vmin, vmax = float(fv.min()), float(fv.max())
     scale, unit = detect_time_unit(fv)
-    meta = {"time_field_unit": unit}
+    read = {"time_field_unit": unit}
     if forced_unit is not None:
         if forced_unit != unit and fv.size >= 100 and vmax > vmin:  # a sweep's spread to judge it by
-            meta["time_unit_detected"] = unit  # what the spread says, against the forced unit
+            read["time_unit_detected"] = unit  # what the spread says, against the forced unit
         scale = dict(_UNITS)[forced_unit]
-        unit = meta["time_field_unit"] = forced_unit
+        unit = read["time_field_unit"] = forced_unit
     spread = vmax - vmin
     # "absolute" = a stamp (epoch s/ns, ...) rather than an offset: much larger than the spread
-    absolute = vmin * scale > 1.0 and abs(vmin) > 1e3 * spread
+    if absolute is None:
+        absolute = vmin * scale > 1.0 and abs(vmin) > 1e3 * spread
     if absolute:
         t0 = vmin * scale
         offsets = (vals - vmin) * scale
         if abs(t0 - header_s) <= 1.0:
             offsets += t0 - header_s  # relative to the header stamp
-            meta["time_reference"] = "header"
+            read["time_reference"] = "header"
         else:
-            meta["time_reference"] = "min"  # absolute clock disagrees with the header: trust the header
+            read["time_reference"] = "min"  # absolute clock disagrees with the header: trust the header
         unit_out = "absolute"
     else:
         offsets = vals * scale
-        meta["time_reference"] = "header"
+        read["time_reference"] = "header"
         unit_out = unit
     shift = 0.0
     omin = float(np.min(offsets[finite])) if not finite.all() else float(offsets.min())
@@ -253,8 +255,8 @@ def _time_offsets(raw: np.ndarray, header_s: float, forced_unit: Optional[str]):
         shift = omin
         offsets -= omin
     if not finite.all():
-        meta["time_invalid"] = int((~finite).sum())
-    return offsets, shift, unit_out, meta
+        read["time_invalid"] = int((~finite).sum())
+    return offsets, shift, unit_out, read
 
 
 def pointcloud2_to_scan(
@@ -304,7 +306,9 @@ def pointcloud2_to_scan(
     if f is None or n == 0:
         times, unit = (None, "none") if f is None else (np.zeros(0), "s")
     else:
-        times, shift, unit, m = _time_offsets(scalar(f), header_s, None if time_unit == "auto" else time_unit)
+        stamped = lidar_type == "livox" and f == "timestamp"  # livox_ros_driver2: absolute ns
+        times, shift, unit, m = _time_offsets(scalar(f), header_s, None if time_unit == "auto" else time_unit,
+                                              absolute=True if stamped else None)
         read.update(m)
         read["time_field"] = f
         stamp += shift
