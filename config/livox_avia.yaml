@@ -49,7 +49,7 @@
       normal_method: auto  # neighbour normals: the non-repetitive pattern has no rings for Ring FALS
       check_normal: true
     odometry:
-      mode: loglio2
+      mode: log2i
       undistort: true
       init_time: 0.0
       init_imu_samples: 20
@@ -60,7 +60,6 @@
       max_velocity: 50.0
       degeneracy_threshold: 0.01
       degeneracy_suppress: 0.003
-      degeneracy_align: 1.0
     publish:
       path_en: true
       scan_publish_en: true

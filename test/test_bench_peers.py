@@ -13,7 +13,7 @@ import pytest
 from loglio2_ros.bench import accuracy as A
 from loglio2_ros.bench import peers as P
 from loglio2_ros.core import so3
-from loglio2_ros.core.config import Config as _Config
+from loglio2_ros.core.config import DEFAULT_MODE, Config as _Config
 from loglio2_ros.sim import generate
 
 
@@ -201,7 +201,7 @@ def test_cli_writes_table_and_json_with_ours_only(tmp_path, capsys):
     assert key == "street/hdl32/2s" and len(recd["systems"]) == 1
     row = recd["systems"][0]
     assert row["system"].startswith("loglio2_ros") and row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.1
-    assert "loglio2_ros (loglio2)" in capsys.readouterr().out
+    assert f"loglio2_ros ({DEFAULT_MODE})" in capsys.readouterr().out
 
 
 def test_accuracy_targets_and_ordering_logic():
@@ -253,7 +253,7 @@ def test_matrix_runs_what_the_sim_supports_and_names_what_it_does_not(tiny, caps
     assert "generate(warp_drive=)" in cells["warp"]["unsupported"] and "rows" not in cells["warp"]
     assert "xyz-999" in cells["alien head"]["unsupported"]
     ours = cells["defaults"]["rows"][0]
-    assert ours["system"] == "loglio2_ros (loglio2)" and ours["ate_rmse_m"] < 0.05
+    assert ours["system"] == f"loglio2_ros ({DEFAULT_MODE})" and ours["ate_rmse_m"] < 0.05
     assert "UNSUPPORTED" in capsys.readouterr().out
     text = A.format_matrix(m, A.matrix_ratios(m))
     assert "street / warp" in text and "UNSUPPORTED" in text

@@ -543,4 +543,5 @@ def test_offline_replay_saves_the_map(sim_recording, tmp_path, capsys):
     assert f"map: {n} points written to {out}" in capsys.readouterr().out and n > 1000
     assert "# frame_id camera_init" in comments
     xyz = np.stack([f["x"], f["y"], f["z"]], 1)
-    assert np.isfinite(xyz).all() and np.unique(np.floor(xyz / 0.2), axis=0).shape[0] == n
+    # one point per 0.2 m voxel (the float32 written can move a point on a voxel face into its neighbour)
+    assert np.isfinite(xyz).all() and np.unique(np.floor(xyz / 0.2), axis=0).shape[0] >= 0.999 * n

@@ -591,11 +591,14 @@ def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, capl
     assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.08
 
 
-def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog):
+def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog, monkeypatch):
     """Clouds without per-point time (recovered from the azimuth: undistortion stays on) and without ring
     (rings recovered): one log line for each recovery for the whole run, no warning, both counted per scan,
     every scan processed, the estimate still follows the ground truth."""
     bare = [("scan", _copy_scan(e[1], ring=None, time=None)) if e[0] == "scan" else e for e in events]
+    from loglio2_ros.core import preprocess
+
+    monkeypatch.setattr(preprocess, "_warned", set())  # its once-per-process log lines, as in a fresh process
     with caplog.at_level(logging.INFO, logger="loglio2_ros"):
         pipe, results = run_events(rec, bare)
     assert not warnings_matching(caplog, "no per-point time") and not warnings_matching(caplog, "no ring field")

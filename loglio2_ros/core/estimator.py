@@ -35,7 +35,8 @@ STAGES = ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total
 # summed over the scans; normal_points / kept is the fraction of kept points with a Ring-FALS normal, derived_rings /
 # derived_times count the scans whose ring / time field was recovered, no_time_scans those left without times
 PREPROCESS_COUNTERS = ("nan_points", "blind_points", "far_points", "bad_ring_points", "filtered_points",
-                       "no_normal_points", "normal_points", "kept", "derived_rings", "derived_times", "no_time_scans")
+                       "no_normal_points", "normal_points", "kept", "derived_rings", "derived_times", "no_time_scans",
+                       "noise_tag_points", "ring_fals_unstructured")
 
 
 @dataclass
@@ -124,7 +125,8 @@ class Estimator:
                             compute_normals=cfg.normal.compute_normal, max_range=cfg.preprocess.max_range,
                             scan_rate=cfg.preprocess.scan_rate, deskewed=cfg.preprocess.deskewed,
                             time_from_azimuth=cfg.preprocess.time_from_azimuth,
-                            ring_recovery=cfg.preprocess.ring_recovery)
+                            ring_recovery=cfg.preprocess.ring_recovery, normal_method=cfg.normal.normal_method,
+                            tag_filter=cfg.preprocess.livox_tag_filter)
         for k in PREPROCESS_COUNTERS:
             if k in ps.counters:
                 self.counters[k] += int(ps.counters[k])

@@ -38,7 +38,7 @@ STANDARD_COUNTERS = ("nan_points", "blind_points", "far_points", "points_beyond_
                      "no_effective_points", "bag_messages_skipped", "zero_velocity_updates", "axis_feature_rows",
                      "axis_feature_points", "scans_dropped_out_of_order", "scans_dropped_duplicate",
                      "scans_reordered", "imu_outages", "scans_imu_outage", "normal_points", "kept",
-                     "derived_rings", "derived_times", "no_time_scans")
+                     "derived_rings", "derived_times", "no_time_scans", "noise_tag_points", "ring_fals_unstructured")
 
 
 class Pipeline:
@@ -188,7 +188,7 @@ class Pipeline:
             "map": self.voxel_map.stats(),
             "mode": self.mode,
             "degenerate_scans": int(self.counters.get("degenerate_scans", 0)),
-            # kept points that got a normal (Ring FALS or neighbour), over all scans; None before any point was kept
+            # kept points that got a normal (Ring FALS or neighbour normals), over all scans; None before any point was kept
             "normal_fraction": (float(self.counters["normal_points"]) / self.counters["kept"]
                                 if self.counters.get("kept") else None),
         }
