@@ -1,9 +1,9 @@
 """sensor_msgs/PointCloud2 <-> numpy, zero-copy, and PointCloud2 -> canonical `Scan`.
 
-Input side of the pipeline (DESIGN.md §1, paper §III system overview): the driver's field
+Input side of the pipeline (paper Fig. 3, the LiDAR input): the driver's field
 layout (Velodyne, Ouster, Hesai, Livox, plain xyz/xyzi) becomes xyz float64, intensity,
 ring and per-point time offsets in seconds from the scan start, with the time unit detected
-from the spread of the values (anchors.md §1.1 "time-unit inconsistency").
+from the spread of the values (drivers disagree on the unit: s, ms, us or ns).
 
 Works on rclpy and rosbags PointCloud2 objects alike (duck typed); rclpy is imported only by
 `to_pointcloud2` when given an rclpy class.
