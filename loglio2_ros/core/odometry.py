@@ -100,7 +100,7 @@ class Pipeline:
             log.warning(msg, *args)
 
     def poll(self) -> List[ScanResult]:
-        """Results of buffered scans whose IMU coverage is now complete (call after feeding IMU samples)."""
+        """Results of buffered scans whose IMU coverage is complete (call after feeding IMU samples)."""
         out = self._take_ready()
         if self.sync.scan_covered():
             out += self._drain(final=False)

@@ -6,8 +6,8 @@ from numba import njit
 from loglio2_ros.core.plane_rigorous import _eigen_ws_nb, _inv_gap, _welford_into
 
 # Eigenbasis rotation guard (dimensionless): eqs. (10), (15), (17) assume theta_j ~ 0 between steps. When
-# lambda_2 ~ lambda_3 the in-plane eigenvectors turn by up to ~0.1 rad per point at n ~ 250 and the eigenvalue
-# variances of eq. (17) drift by ~4 theta per step; a LUFA step whose eigenbasis turned by more than
+# lambda_2 ~ lambda_3 the in-plane eigenvectors can turn by a large angle per added point, and the eigenvalue
+# variances of eq. (17) drift in proportion to that angle; a LUFA step whose eigenbasis turned by more than
 # asin(ROT_MAX) is refused (rigorous instead). 1.0 disables the guard (the paper's plain LUFA).
 ROT_MAX = 0.03
 

@@ -169,8 +169,7 @@ def _rigorous_from_center_nb(points, covs, idx, n, center, evals, evecs, cov6, e
     given decomposition into cov6, eigvar (overwritten); the O(n) form the moments recompute is tested
     against.
 
-    Allocation-free: every accumulator and per-point temporary is a scalar (kept in registers), in the
-    same order of floating-point operations as the array form it replaced (bit-identical)."""
+    Allocation-free: every accumulator and per-point temporary is a scalar (kept in registers)."""
     nf = float(n)
     U00, U01, U02 = evecs[0, 0], evecs[0, 1], evecs[0, 2]
     U10, U11, U12 = evecs[1, 0], evecs[1, 1], evecs[1, 2]
@@ -376,7 +375,7 @@ _W_Q, _W_C1, _W_C2, _W_P, _W_F, _W_N = 0, 3, 21, 57, 93, 111
 MOM_WS = 117  # scratch length of `plane_apply_rigorous_moments_nb`
 # The moments form carries a cancellation error of ~eps |x|^2 |Sigma| in the centred sums, which the normal's
 # Jacobian divides by the eigen-gaps: when lambda_2 - lambda_1 <= MOM_GAP_MIN (lambda_3 + |q - o|^2) (points on a
-# line, to rounding) it is no longer negligible (`moments_reliable`). No plane is determined by such points: the
+# line, to rounding) it is not negligible (`moments_reliable`). No plane is determined by such points: the
 # voxel map does not take them for one.
 MOM_GAP_MIN = 1e-9
 

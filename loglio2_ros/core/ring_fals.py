@@ -1,7 +1,7 @@
 """Ring FALS point normals on the ring x azimuth range image (paper §VI-A, "Pre-processing").
 
 FALS of Badino et al. (2011), "Fast and accurate computation of surface normals from range
-images", as used by LOG-LIO/LOG-LIO2 (anchors §2.2(i)). Every pixel holds one point p = rho v
+images", as used by LOG-LIO/LOG-LIO2 (the reference code's Ring FALS). Every pixel holds one point p = rho v
 (v its unit bearing, rho its range). A plane n^T p = delta through the pixels of a W x W window
 gives, with n~ = n / delta,
 
@@ -29,8 +29,8 @@ Differences from the reference, on purpose:
 import logging
 import math
 
-# All kernels here are serial: the median's vectorised form (`_median_block`) replaced the former 2-thread
-# parfor, which cost ~1.5 s of cold compile and gave nothing on the shared two cores.
+# All kernels here are serial (no parallel=True): the median is vectorised over the pixels (`_median_block`);
+# a parallel loop would add cold-compile time for no gain at a scan's size.
 
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
@@ -74,7 +74,8 @@ def _atan2_fast(y, x):
 def _build_image(points, ring, n_rings, n_cols, rng, vec, pix):
     """Range image: rng (R, C) range (0 = empty), vec (R, C, 3) unit bearing, pix (N,) pixel or -1.
 
-    Column from atan2(y, -x) in [0, 360) degrees, rounded to the nearest of n_cols bins (anchors §2.2).
+    Column from atan2(y, -x) in [0, 360) degrees, rounded to the nearest of n_cols bins (as the reference
+    LOG-LIO2 code does).
     A later point overwrites an earlier one in the same pixel. The angle comes from a polynomial
     (`_atan2_fast`, cheaper than libm's); within ten times its error of a bin edge it is recomputed with
     math.atan2, so every column is the one math.atan2 gives.
@@ -162,7 +163,7 @@ def _fals_normals(rng, vec, half, min_valid, include_empty, sin_el, out):
     along its row over the window width (horizontal wrap at 360 deg) into a rolling buffer of the last
     2 half + 1 rows, and those row sums are added over the window rows (clipped at the top / bottom edge).
     The valid-pixel count and the occupied rows / columns of every window come the same way from per-row
-    bit masks. Serial: faster than the former per-window loop on two threads, and a third of its compile.
+    bit masks. Serial (no parallel loop): each pixel's contribution is summed once, not once per window.
     sin_el (R,): mean sin(elevation) per row, used for the empty pixels when include_empty.
     out (R, C, 3) is written for every pixel (NaN where no normal). Returns the number of valid
     pixels left without a normal.
@@ -614,7 +615,7 @@ def _median_gather(nrmp, half, pix, out):
     """The median-filtered normal at each requested pixel only (pix -1: NaN); same values as
     `_median_filter` followed by `_gather`, without filtering pixels no kept point uses.
     nrmp (R + 2 _PAD, C, 3): the normal image between _PAD NaN rows above and below.
-    Serial: parallel=True cost ~1.5 s of cold compile for no gain on the shared two cores.
+    Serial (no parallel=True: it would add cold-compile time for no gain at a scan's size).
     5 x 5 only (`_median_block`); other sizes: `_median_gather_select`."""
     if half != 2:
         raise ValueError("_median_gather is the 5 x 5 median")

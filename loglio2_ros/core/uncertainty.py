@@ -34,8 +34,8 @@ from .so3 import skew
 log = logging.getLogger(__name__)
 
 COS_INCIDENT_MIN = np.cos(np.deg2rad(75.0))  # the reference's incident_cos_min (alpha clamped at 75 deg)
-# The per-point kernels run serially: parallel=True gains nothing at a scan's size and costs seconds of cold
-# JIT compile.
+# The per-point kernels run serially: parallel=True gains nothing at a scan's size and adds cold JIT compile
+# time.
 
 
 @njit(cache=True, nogil=True)
@@ -243,7 +243,7 @@ def _world_cov_nb(points_l, covs_l, R_wl, Rt, M, base, P_rot_LI, has_ext):
     # Sigma_w = R Sigma_b R^T + R [p_b]x P_R [p_b]x^T R^T + P_p
     # computed as R_wl (Sigma_L + [p_L]x P_RLI [p_L]x^T) R_wl^T + R P_tLI R^T + [R p_b]x (R P_R R^T) [R p_b]x^T + P_p
     # with the pose products R_wl = R R_LI, Rt = R t_LI, M = R P_R R^T, base = R P_tLI R^T + P_p given
-    # (symmetric: the upper triangle, mirrored; no matrix products in here: they cost seconds of compile time)
+    # (symmetric: the upper triangle, mirrored; no matrix products in here: they are costly to compile)
     n = points_l.shape[0]
     out = np.empty((n, 3, 3))
     K = np.empty((3, 3))

@@ -88,7 +88,7 @@ def prepare_batch(points, covs, normals, use_normals, sensor, use_sensor, voxel_
         n += 1
     if n > 1:
         # stable merge sort of the kept points by root key; written out here rather than np.argsort
-        # (kind="mergesort"), which costs ~1 s more numba compile time
+        # (kind="mergesort"), whose numba implementation is costly to compile
         _merge_sort_by(keys, order, n)
     return n
 

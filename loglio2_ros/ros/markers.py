@@ -2,7 +2,7 @@
 
 One flat CYLINDER per plane from `VoxelMap.export_planes(changed_only=True)`: positioned at the plane
 centre, oriented by the eigenvector basis [u3 (max), u2 (mid), u3 x u2 (normal)] (always right-handed;
-the reference can emit a left-handed basis, anchors §7.10), scaled (3 sqrt(l3), 3 sqrt(l2), thin) and
+the reference LOG-LIO2 code can emit a left-handed basis), scaled (3 sqrt(l3), 3 sqrt(l2), thin) and
 coloured by jet((min(tr Sigma_nn, 0.25) / 0.25)^0.2) as in LOG-LIO2's pubSinglePlane. Only changed planes
 are sent; removed planes (or voxels that stopped being planar) get a DELETE.
 

@@ -81,7 +81,7 @@ def pose_covariance_world(cov6, R) -> np.ndarray:
 def odometry_msg(res, frame_id: str = "camera_init", child_frame_id: str = "body"):
     """nav_msgs/Odometry of the IMU (body) pose at the scan end.
 
-    Pose covariance in ROS order [x y z rx ry rz] (the reference fills [rot, pos]; anchors §7.6), expressed
+    Pose covariance in ROS order [x y z rx ry rz] (the reference LOG-LIO2 code fills [rot, pos] instead), expressed
     in `frame_id` as nav_msgs specifies: see `pose_covariance_world`.
     The twist is expressed in the child frame, as nav_msgs specifies: linear = R^T v, angular = omega.
     """
