@@ -89,7 +89,7 @@ def _jacobi3(B, V):
 
 @njit(cache=True, nogil=True)
 def plane_eigen_nb(A, evals, evecs):
-    """Eigen-decomposition of the symmetric A in place: evals ascending, evecs columns.
+    """Eigen-decomposition of the symmetric A in place (eq. (2)): evals ascending, evecs columns.
 
     Jacobi sweeps warm-started from the evecs passed in (orthonormal, or all zero for a first fit), so a
     LUFA step costs one or two sweeps; each column's sign is kept continuous with the previous evecs
