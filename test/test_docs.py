@@ -76,7 +76,9 @@ def _resolves(path, attrs):
 
 
 def _doc_tokens():
-    return TOKEN.findall(DOC.read_text())
+    """Inline code spans, line by line, outside fenced blocks."""
+    text = re.sub(r"^```.*?^```", "", DOC.read_text(), flags=re.S | re.M)
+    return [t for line in text.splitlines() for t in TOKEN.findall(line)]
 
 
 def _all_defined():
