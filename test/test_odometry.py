@@ -25,10 +25,11 @@ def test_street_20s_ate_bound(street20, street_run):
     m = ate_of(results, street20.gt)
     print("street 20 s ATE", m["ate_rmse_m"], "max", m["ate_max_m"])
     # every scan has a pose but those of the static initialisation window (odometry.init_time at rest)
-    assert pipeline.counters["scans_init_wait"] <= 16
+    cfg = pipeline.cfg
+    assert pipeline.counters["scans_init_wait"] <= round(cfg.odometry.init_time * cfg.preprocess.scan_rate) + 1
     assert len(results) >= len(street20.scans) - pipeline.counters["scans_init_wait"] - 2
     assert m["coverage"] > 0.95
-    assert m["ate_rmse_m"] < 0.05
+    assert m["ate_rmse_m"] < 0.007  # measured 0.0034 m
     assert pipeline.counters["resets"] == 0
     # the trajectory really moves: the bound is not met by standing still
     assert np.linalg.norm(results[-1].p - results[0].p) > 40.0
@@ -41,7 +42,7 @@ def test_undistortion_matters(street20, street_run):
     on = ate_of(results, street20.gt)["ate_rmse_m"]
     off = ate_of(results_off, street20.gt)["ate_rmse_m"]
     print(f"ATE with undistortion {on:.4f} m, without {off:.4f} m")
-    assert off > 2.0 * on
+    assert off > 20.0 * on  # measured ratio 54
 
 
 def test_result_fields(street20, street_run):
@@ -52,7 +53,7 @@ def test_result_fields(street20, street_run):
     assert r.cov6.shape == (6, 6) and np.allclose(r.cov6, r.cov6.T)
     assert np.all(np.linalg.eigvalsh(r.cov6) > 0)
     assert r.points_world.dtype == np.float32 and len(r.points_world) > 1000
-    assert r.n_effective > 500
+    assert r.n_effective > 2500
     for stage in ("preprocess", "undistort", "downsample", "ieskf", "map_update", "total"):
         assert r.timings_ms[stage] >= 0
 
@@ -96,7 +97,7 @@ def test_looped_recording_resets_once_and_recovers(short_rec):
     second = _feed(p, short_rec)  # the bag loops: stamps jump back to the start
     assert p.counters["resets"] == 1
     a, b = ate_of(first, short_rec.gt), ate_of(second, short_rec.gt)
-    assert b["ate_rmse_m"] < 0.05 and a["ate_rmse_m"] < 0.05
+    assert b["ate_rmse_m"] < 0.009 and a["ate_rmse_m"] < 0.009  # measured 0.0044 m
     assert len(second) >= len(first) - 1
 
 
@@ -126,7 +127,7 @@ def test_empty_and_nan_scans_are_skipped_and_counted(short_rec):
     assert p.add_scan(empty) == [] and p.add_scan(nan) == []
     assert p.counters["scans_skipped_empty"] == 2
     assert p.counters["nan_points"] >= 100
-    assert np.all(np.isfinite(results[-1].p)) and n > 30
+    assert np.all(np.isfinite(results[-1].p)) and n >= len(short_rec.scans) - 2
 
 
 @pytest.mark.parametrize("init_time", [0.0, 1.0])
@@ -213,7 +214,7 @@ def test_registered_clouds_carry_the_input_intensity(short_rec):
         assert r.intensity_world.shape == (len(r.points_world),)
         # dense: every point is an input point, with its intensity
         d, idx = cKDTree(to_world(s.points)).query(r.points_world_dense.astype(np.float64))
-        assert d.max() < 1e-4
+        assert d.max() < 1e-5  # float32 rounding of world coordinates
         np.testing.assert_array_equal(r.intensity_world_dense, s.intensity[idx])
         if r.status == "init":  # the first map is not downsampled
             np.testing.assert_array_equal(r.intensity_world, r.intensity_world_dense)
@@ -229,11 +230,11 @@ def test_registered_clouds_carry_the_input_intensity(short_rec):
         mean_i = np.bincount(inv, s.intensity[kept].astype(np.float64)) / cnt
         assert len(r.points_world) == len(keys)
         d, g = cKDTree(to_world(cen)).query(r.points_world.astype(np.float64))
-        assert d.max() < 1e-4 and np.unique(g).shape[0] == len(g)
+        assert d.max() < 1e-5 and np.unique(g).shape[0] == len(g)
         np.testing.assert_allclose(r.intensity_world, mean_i[g], rtol=1e-6)
-        assert np.count_nonzero(cnt[g] >= 2) > 100  # many voxels really average several points
+        assert np.count_nonzero(cnt[g] >= 2) > 350  # many voxels really average several points
         checked += 1
-    assert checked >= 3
+    assert checked == len(results) - 1  # every scan but the first map
 
 
 def test_the_measurement_gates_with_the_propagated_covariance(short_rec, monkeypatch):
@@ -257,7 +258,7 @@ def test_the_measurement_gates_with_the_propagated_covariance(short_rec, monkeyp
     monkeypatch.setattr(estimator.ieskf, "iterated_update", update)
     cfg = Config.from_flat(dict(short_rec.params, **{"preprocess.Horizon_SCAN": 600}))
     _feed(Pipeline(cfg), short_rec)
-    assert len(seen) > 10
+    assert len(seen) > 20
     for s in seen:
         np.testing.assert_array_equal(s["gate"], s["prior"])
     # propagation grows the pose blocks: the gate is wider than with the previous posterior

@@ -30,7 +30,7 @@ def test_rest_needs_the_lidars_agreement():
     # registration noise of a few mm in one scan is no motion (the speed is over at least rest_window)
     x.p = np.array([0.8 * cfg.rest_max_speed * cfg.rest_window, 0.0, 0.0])
     x1, P1, applied = rest.update(x, P, _imu(t0=0.1), x.p, 0.2)
-    assert applied and abs(x1.v[0]) < 0.5 * abs(x.v[0]) and rest.at_rest
+    assert applied and abs(x1.v[0]) < 1e-3 * abs(x.v[0]) and rest.at_rest
     x1.p = np.array([1.2 * cfg.rest_max_speed * cfg.rest_window, 0.0, 0.0])
     x2, _, applied = rest.update(x1, P1, _imu(t0=0.2), x1.p, 0.3)
     assert not applied and not rest.at_rest and x2 is x1  # the LiDAR moved: the rest is over, for good
@@ -111,6 +111,6 @@ def test_a_moving_start_is_tracked_from_its_first_scan(scene, seed, lidar, crop,
     first = ate_of(window(res_mov)[:15], rec.gt)["ate_rmse_m"]
     print(scene, lidar, "rest", ate_rest, "moving", m["ate_rmse_m"], "first 1.5 s", first, dict(pipe.counters))
     assert pipe.counters["resets"] == 0 and m["coverage"] > 0.95
-    assert len(z_mov) == 0 and len(z_rest) > 5  # no rest at a moving start; the rest twin has one
-    assert _speed(rec, z_rest).max() < 0.1  # never a zero-velocity update while moving
+    assert len(z_mov) == 0 and len(z_rest) > 10  # no rest at a moving start; the rest twin has one
+    assert _speed(rec, z_rest).max() < 0.03  # never a zero-velocity update while moving (measured 0.014 m/s)
     assert m["ate_rmse_m"] < bound and first < first_bound

@@ -69,7 +69,7 @@ def test_zero_velocity_update_is_the_dense_kalman_step():
     P_d = I_KH @ P @ I_KH.T + K @ Rm @ K.T
     assert np.abs(x.boxminus(prior) - dx).max() < 1e-12
     assert np.abs(P1 - P_d).max() < 1e-12 * np.abs(P).max()
-    assert np.abs(x.v).max() < 0.01 and np.abs(x.g - prior.g).max() > 1e-4  # v pulled to 0, g corrected
+    assert np.abs(x.v).max() < 0.01 and np.abs(x.g - prior.g).max() > 0.015  # v pulled to 0, g corrected
     assert np.linalg.eigvalsh(P1).min() > 0
     with pytest.raises(ValueError):
         ieskf.zero_velocity_update(prior, P, 0.0)
@@ -110,7 +110,7 @@ def test_aligned_rows_keep_their_information_along_the_weak_axis():
     x_d = prior.boxplus(K @ z0)
     assert np.abs(x1.boxminus(x_d)).max() < 1e-9
     assert abs((x1.p[0] - prior.p[0]) - 0.3) < 0.03  # the end face moved the axis
-    assert P1[0, 0] < 0.01 * P[0, 0]
+    assert P1[0, 0] < 1e-4 * P[0, 0]  # measured 5e-5
     # the same rows without the flag: the axis (p_x, v_x, b_a along R^T x) stays at the prediction
     x0, P0, info0 = ieskf.iterated_update(prior, P, lambda x: fn(x, flag=False), max_iter=1, suppress_ratio=0.05)
     a = info0["weak_axes"][0]
@@ -126,7 +126,7 @@ def test_too_few_aligned_rows_freeze_the_axis():
     xu, _, _ = ieskf.iterated_update(prior, P, lambda x: fn(x, flag=False), max_iter=2, suppress_ratio=0.01)
     assert info["n_frozen"] == 3 and np.abs(x.boxminus(xu)).max() < 1e-12 and abs(x.p[0] - prior.p[0]) < 1e-4
     x3, _, info3 = ieskf.iterated_update(prior, P, fn, max_iter=2, suppress_ratio=0.01, min_aligned=2)
-    assert info3["n_frozen"] == 0 and x3.p[0] - prior.p[0] > 0.1  # two rows are enough when allowed
+    assert info3["n_frozen"] == 0 and x3.p[0] - prior.p[0] > 0.14  # two rows are enough when allowed
 
 
 def test_weak_position_axes_of_a_corridor():
@@ -208,14 +208,14 @@ def test_axis_feature_planes_against_brute_force():
         u *= np.sign(u @ nq[i])
         assert np.abs(center[i] - c).max() < 1e-9 and np.abs(normal[i] - u).max() < 1e-6
         assert 0.0 < var[i] < 1e-4
-    assert abs(normal[0] @ (q[0] - center[0]) + 0.07) < 0.01  # 7 cm behind the face (normal -x)
+    assert abs(normal[0] @ (q[0] - center[0]) + 0.07) < 0.0025  # 7 cm behind the face (normal -x)
     fm.add(np.zeros((0, 3)), np.zeros((0, 3)), np.array([200.0, 0.0, 0.0]), 100.0)  # out of range: pruned
     assert len(fm) == 0
 
 
 def test_static_identical_scans_do_not_drift():
     """A static sensor seeing the same tunnel scan 15 times stays put: with the weak axis left to the prediction
-    (Schmidt update) nothing moves p/v along it (it drifted 0.45-0.85 m in 1.5 s before)."""
+    (Schmidt update) nothing moves p/v along it."""
     from loglio2_ros.core.config import Config
     from loglio2_ros.replay import run_pipeline_on_recording
     from loglio2_ros.sim import generate
@@ -228,7 +228,7 @@ def test_static_identical_scans_do_not_drift():
     pipe, res, _ = run_pipeline_on_recording(rec, Config.from_flat(params))
     p = np.array([r.p for r in res])
     assert np.isfinite(p).all() and pipe.counters["degenerate_scans"] > 0
-    assert np.abs(p - p[0]).max() < 0.05
+    assert np.abs(p - p[0]).max() < 0.005  # measured 2.2 mm
 
 
 def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
@@ -272,13 +272,12 @@ def test_a_skipped_update_keeps_the_weak_axis_hold(monkeypatch):
     assert mode["skip"], "the tunnel never reported a weak axis"
     np.testing.assert_array_equal(pipe.estimator.weak_axes, held)  # kept through the skipped update
     np.testing.assert_array_equal(seen_holds[-1], held)  # and it was the hold the skipped update was given
-    assert abs(abs(held[0, 0]) - 1.0) < 0.05  # the tunnel axis (x)
+    assert abs(abs(held[0, 0]) - 1.0) < 5e-4  # the tunnel axis (x)
 
 
 def test_tunnel_20s_stays_on_the_axis():
     """20 s in the simulated tunnel (seed 3, unseen by the tuning; hdl32): the axis is pinned by the end faces
-    of the wall cabinets (rows aligned with the weak axis) and the initial rest (zero-velocity updates).
-    Measured 0.035 m ATE (max 0.06); zero-velocity updates alone 0.27 m, the Schmidt freeze alone 0.79 m."""
+    of the wall cabinets (rows aligned with the weak axis) and the initial rest (zero-velocity updates)."""
     from loglio2_ros.core.config import Config
     from loglio2_ros.replay import ate_of, run_pipeline_on_recording
     from loglio2_ros.sim import generate
@@ -290,17 +289,16 @@ def test_tunnel_20s_stays_on_the_axis():
     p = np.array([r.p for r in res])
     assert np.isfinite(p).all() and pipe.counters["resets"] == 0 and m["coverage"] > 0.95
     assert pipe.counters["degenerate_scans"] > 0.8 * len(res)  # reported: it is a degenerate recording
-    assert pipe.counters["axis_feature_rows"] > 0 and pipe.counters["zero_velocity_updates"] > 5
+    assert pipe.counters["axis_feature_rows"] > 400 and pipe.counters["zero_velocity_updates"] > 10
     assert np.linalg.norm(p[-1] - p[0]) > 50.0  # it really drives
-    assert m["ate_rmse_m"] < 0.2
+    assert m["ate_rmse_m"] < 0.035  # measured 0.017 m
 
 
 def test_tunnel_20s_pvlio_keeps_the_axis():
     """pvlio (range + bearing only) in the simulated tunnel (seed 0, 20 s, hdl32): without the incidence term its
-    along-axis information ratio sat just above the weak-axis threshold in the first seconds of driving, the
-    axis was released to the plain update, which dragged it with a shrinking P, and the end faces' rows were
-    gated out from then on: ATE 1.90 m (max 3.87; 60 s: 25.5 m). With the weak axis held (hysteresis,
-    ieskf.WEAK_HOLD_FACTOR): 0.072 m (max 0.105), loglio2 0.085 m on the same recording; bound as for loglio2."""
+    along-axis information ratio sits just above the weak-axis threshold in the first seconds of driving; the
+    hysteresis (ieskf.WEAK_HOLD_FACTOR) keeps the axis held, so the plain update does not drag it with a
+    shrinking P and the end faces' rows stay in."""
     from loglio2_ros.core.config import Config
     from loglio2_ros.replay import ate_of, run_pipeline_on_recording
     from loglio2_ros.sim import generate
@@ -312,5 +310,5 @@ def test_tunnel_20s_pvlio_keeps_the_axis():
     m = ate_of(res, rec.gt)
     print("pvlio tunnel 20 s ATE", m["ate_rmse_m"], "max", m["ate_max_m"], dict(pipe.counters))
     assert pipe.mode == "pvlio" and pipe.counters["resets"] == 0 and m["coverage"] > 0.95
-    assert pipe.counters["axis_feature_rows"] > 0
-    assert m["ate_rmse_m"] < 0.2 and m["ate_max_m"] < 0.5
+    assert pipe.counters["axis_feature_rows"] > 200
+    assert m["ate_rmse_m"] < 0.12 and m["ate_max_m"] < 0.18  # measured 0.057 m, max 0.089 m
