@@ -108,7 +108,7 @@ def test_baseline_is_sane(rec, baseline):
     n_init = pipe.counters["scans_skipped_init"]
     assert n_init * PERIOD <= max(getattr(pipe.cfg.odometry, "init_time", 0.0), 0.1) + PERIOD + 1e-9  # static init
     assert len(results) == len(rec.scans) - n_init
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.006  # measured 0.0027 m
     assert np.linalg.norm(results[-1].p - results[0].p) > 5.0
     assert pipe.counters["resets"] == 0
 
@@ -198,7 +198,7 @@ def test_imu_gap_propagates_logs_and_inflates_covariance(rec, events, baseline, 
     print("position covariance trace ratio gap / clean:", np.round(ratios, 2))
     assert max(ratios) > 1.5
     # it recovers: ATE over the whole run stays small
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.15
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.008  # measured 0.0040 m
 
 
 def test_scan_newer_than_newest_imu_waits_bounded(rec, events):
@@ -223,7 +223,7 @@ def test_scan_newer_than_newest_imu_waits_bounded(rec, events):
     out += pipe.flush()
     after = [r for r in out if r.stamp > 3.0]
     assert len(after) >= int(cfg.odometry.imu_wait / PERIOD) - 1  # the wait: scans shortly after the stop still out
-    assert pipe.counters["scans_imu_late"] >= 1
+    assert pipe.counters["scans_imu_late"] >= 8
     skipped = sum(v for k, v in pipe.counters.items() if k.startswith("scans_skipped"))
     assert len(out) + skipped == len(rec.scans)  # every scan accounted for
 
@@ -261,8 +261,8 @@ def test_imu_outage_with_a_lidar_gap_is_still_an_outage(rec, events, baseline):
     the first scans after the gap are far ahead of the IMU and of the last scan accepted, but they keep the scan
     spacing among themselves, so the FUTURE_RUN_OUTAGE-th of them declares the outage instead of every later scan
     being dropped as a glitch (what happened when only the last accepted scan counted). With neither IMU nor LiDAR
-    for 1 s while driving the pose then drifts (measured ATE 1.13 m, against 0.017 m for the outage alone): the
-    bound only asks that it stays finite and bounded, the counters are the point."""
+    for 1 s while driving the pose drifts about twice as far as through the outage alone; the counters are the
+    point, the bound keeps the drift from growing unseen."""
     from loglio2_ros.core.sensor_sync import FUTURE_RUN_OUTAGE
     t0, t1 = OUTAGE
     ev = [e for e in events if not (e[0] == "imu" and t0 < e[1] < t1)
@@ -273,7 +273,7 @@ def test_imu_outage_with_a_lidar_gap_is_still_an_outage(rec, events, baseline):
     assert pipe.counters["scans_skipped_future_stamp"] == FUTURE_RUN_OUTAGE - 1
     assert len(results) == len(baseline[1]) - n_gap - (FUTURE_RUN_OUTAGE - 1)
     assert_finite(results)
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 2.0
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05  # measured 0.026 m
 
 
 # ------------------------------------------------------------------------------------------------ scan order
@@ -318,7 +318,7 @@ def test_a_scan_received_twice_is_processed_once(rec, events, baseline, caplog, 
 def test_late_scans_after_a_newer_one_was_processed_are_dropped_and_counted(rec, events, baseline, caplog):
     """Scans 20 and 30 arrive two scans late (after newer scans were processed) and scan 10 is sent again 1 s
     later (0.5 s out of order, below the loop tolerance): all three are dropped and counted, one warning, no
-    reset; the other scans' poses stay within 1 cm of the in-order run (they lose at most one scan's map points)."""
+    reset; the other scans' poses stay within 4 mm of the in-order run (they lose at most one scan's map points)."""
     idx = _scan_positions(events)
     late = {idx[20]: idx[22], idx[30]: idx[32]}
     ev = []
@@ -339,8 +339,8 @@ def test_late_scans_after_a_newer_one_was_processed_are_dropped_and_counted(rec,
     assert all(r.stamp in base for r in results)
     dp = max(float(np.linalg.norm(r.p - base[r.stamp].p)) for r in results)
     print(f"largest position difference from the in-order run: {dp * 1e3:.2f} mm")
-    assert dp < 0.01
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < ate_of(baseline[1], rec.gt)["ate_rmse_m"] + 0.005
+    assert dp < 0.004  # measured 2.1 mm
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < ate_of(baseline[1], rec.gt)["ate_rmse_m"] + 0.001
 
 
 def test_scan_stamp_far_backwards_still_resets(rec, events):
@@ -393,8 +393,8 @@ def test_imu_outage_is_logged_and_counted_as_such(rec, imu_outage):
 def test_imu_outage_scans_processed_and_trajectory_sane(rec, baseline, imu_outage):
     """Through the outage the scans are processed without IMU (last sample held, P inflated, the LiDAR update
     correcting every scan): none is lost, the covariance grows during the outage, and the poses stay within
-    10 cm of the clean run's (measured 5.5 cm at most, 2.3 cm at the end; 10 cm is 2 % of the 5 m driven in the
-    outage and a fifth of a map leaf voxel, so the map stays consistent), 3 cm by the end of the recording."""
+    7 cm of the clean run's (1.4 % of the 5 m driven in the outage, well inside a map leaf voxel, so the map stays
+    consistent), 2 cm by the end of the recording."""
     pipe, results, _ = imu_outage
     t0, t1 = OUTAGE
     assert_finite(results)
@@ -402,11 +402,11 @@ def test_imu_outage_scans_processed_and_trajectory_sane(rec, baseline, imu_outag
     assert [round(r.stamp, 6) for r in results] == list(base)
     dp = np.array([np.linalg.norm(r.p - base[round(r.stamp, 6)].p) for r in results])
     print(f"position difference from the clean run: max {dp.max() * 100:.1f} cm, last {dp[-1] * 100:.1f} cm")
-    assert dp.max() < 0.10 and dp[-1] < 0.03
+    assert dp.max() < 0.07 and dp[-1] < 0.02  # measured 3.4 cm, 1.1 cm
     during = [r for r in results if t0 + 0.5 < r.stamp < t1]
     ratio = max(np.trace(r.cov6[:3, :3]) / np.trace(base[round(r.stamp, 6)].cov6[:3, :3]) for r in during)
     assert ratio > 1.5
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.026  # measured 0.013 m
 
 
 def _from(events, t0):
@@ -588,18 +588,21 @@ def test_bad_clouds_in_a_bag_rejected_or_cleaned_and_counted(rec, tmp_path, capl
     msgs = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
     for k, text in rejected.items():
         assert any(text in m for m in msgs), f"no clear message for the cloud with a bad {text}: {msgs}"
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.08
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.005  # measured 0.0023 m
 
 
-def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog):
+def test_missing_time_and_ring_fields_fall_back_warned_once(rec, events, caplog, monkeypatch):
     """Clouds without per-point time (recovered from the azimuth: undistortion stays on) and without ring
-    (rings recovered): one warning for the rings for the whole run, none for the times, every scan processed,
-    the estimate still follows the ground truth."""
+    (rings recovered): one log line for the rings for the whole run, no warning for the times, every scan
+    processed, the estimate still follows the ground truth."""
+    from loglio2_ros.core import preprocess
+
+    monkeypatch.setattr(preprocess, "_warned", set())  # once per process: forget what earlier tests logged
     bare = [("scan", _copy_scan(e[1], ring=None, time=None)) if e[0] == "scan" else e for e in events]
-    with caplog.at_level(logging.WARNING, logger="loglio2_ros"):
+    with caplog.at_level(logging.INFO, logger="loglio2_ros"):
         pipe, results = run_events(rec, bare)
     assert not warnings_matching(caplog, "no per-point time")
-    assert len(warnings_matching(caplog, "no ring field")) == 1
+    assert len([r for r in caplog.records if "no ring field" in r.getMessage()]) == 1
     assert_finite(results)
     assert len(results) >= len(rec.scans) - pipe.counters["scans_skipped_init"] - 1
     ate = ate_of(results, rec.gt)["ate_rmse_m"]
@@ -636,7 +639,7 @@ def test_ten_times_the_points(rec, events, baseline):
     assert len(results) == len(baseline[1])
     d = max(np.linalg.norm(a.p - b.p) for a, b in zip(results, baseline[1]))
     print("10x points: max position difference to the clean run", d)
-    assert d < 0.05
+    assert d < 0.0025  # measured 1.2 mm
     assert pipe.counters["scans_failed"] == 0
 
 
@@ -653,7 +656,7 @@ def test_bag_run_matches_in_memory_run(rec, clean_bag, baseline):
     _, pipe, results = clean_bag
     assert len(results) == len(baseline[1])
     assert pipe.counters.get("bag_messages_skipped", 0) == 0
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.05
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.006  # measured 0.0027 m
 
 
 def _restamped_items(rec, header_shift, time_shift):
@@ -681,7 +684,7 @@ def test_header_stamp_at_scan_end_detected_from_point_times(rec, clean_bag, tmp_
     pipe, results, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
     dt, dp = _max_pose_diff(results, clean_bag[2])
     print(f"end-stamped header: max |dt| {dt:.2e} s, max |dp| {dp:.2e} m")
-    assert dt < 1e-6 and dp < 2e-3
+    assert dt < 1e-8 and dp < 1e-7  # rounding of the shifted stamps only: measured 1.3e-9 s, 9e-9 m
     assert pipe.counters["resets"] == 0
 
 
@@ -691,12 +694,12 @@ def test_lidar_time_offset_parameter(rec, clean_bag, tmp_path):
     bag = write_bag(tmp_path / "late_header", _restamped_items(rec, PERIOD, 0.0))
     _, fixed, _, _ = run_pipeline_on_bag(bag, _cfg(rec, **{"common.lidar_time_offset": -PERIOD}), progress=False)
     dt, dp = _max_pose_diff(fixed, clean_bag[2])
-    assert dt < 1e-6 and dp < 2e-3
+    assert dt < 1e-8 and dp < 1e-7  # rounding of the shifted stamps only
     _, late, _, _ = run_pipeline_on_bag(bag, _cfg(rec), progress=False)
     ate_clean = ate_of(clean_bag[2], rec.gt)["ate_rmse_m"]
     ate_late = ate_of(late, rec.gt)["ate_rmse_m"]
     print(f"ATE clean {ate_clean:.4f} m, header 0.1 s late without the offset {ate_late:.4f} m")
-    assert ate_late > 3 * ate_clean
+    assert ate_late > 50 * ate_clean  # measured ratio 111
 
 
 @pytest.fixture(scope="module")
@@ -739,7 +742,7 @@ def test_looped_bag_resets_once_with_one_log_line(clean_bag, looped_run, rec):
     k = next(i for i in range(1, len(results)) if results[i].stamp < results[i - 1].stamp)
     first, second = results[:k], results[k:]
     assert len(first) >= n - 1 and len(second) == n
-    assert ate_of(second, rec.gt)["ate_rmse_m"] < 0.05
+    assert ate_of(second, rec.gt)["ate_rmse_m"] < 0.006  # measured 0.0027 m
     dt, dp = _max_pose_diff(second, clean_bag[2])  # a clean restart: the same run again
     assert dt < 1e-9 and dp < 1e-9
 
@@ -784,7 +787,7 @@ def test_scan_result_as_soon_as_its_imu_arrives(rec, events):
         j = int(np.searchsorted(imu_t, t_end - 1e-9))
         if j < len(imu_at) and out_at[round(t_end, 6)] > imu_at[j][1]:
             late.append(t_end)
-    assert len(out_at) > 10
+    assert len(out_at) > 14
     assert not late, f"{len(late)} scans waited for the next scan although their IMU had arrived"
 
 
@@ -801,7 +804,7 @@ def test_truncated_bag_processes_readable_part_and_counts_skipped(rec, clean_bag
     pipe, results, _, _ = run_pipeline_on_bag(str(dst), _cfg(rec), progress=False)
     n = len(clean_bag[2])
     print(f"truncated at 60 %: {len(results)}/{n} scans, skipped {pipe.counters['bag_messages_skipped']}")
-    assert 0.4 * n < len(results) < 0.75 * n
+    assert 0.5 * n < len(results) < 0.7 * n  # measured 0.6 n
     assert pipe.counters["bag_messages_skipped"] > 0
     assert_finite(results)
     dt, dp = _max_pose_diff(results, clean_bag[2][:len(results)])  # the readable part is the same run
@@ -842,13 +845,13 @@ def test_degenerate_stretch_flagged_covariance_grows_and_recovers(rec, events, b
     grow = ratio(inside[-1])
     back = ratio(late[-1])
     print(f"horizontal position covariance vs clean: end of the stretch x{grow:.1f}, 1 s after x{back:.2f}")
-    assert grow > 3.0 and back < 1.5
-    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.3
+    assert grow > 10.0 and back < 1.1  # measured x21, x1.045
+    assert ate_of(results, rec.gt)["ate_rmse_m"] < 0.007  # measured 0.0034 m
 
 
 def test_tunnel_no_nan_degeneracy_in_summary_bounded_error():
-    """The near-degenerate tunnel (issue 5 target): no NaN, most scans flagged and counted in the summary, the
-    aligned error stays within 2 m."""
+    """The near-degenerate tunnel: no NaN, most scans flagged and counted in the summary, the aligned error stays
+    within 0.3 m."""
     tun = generate("tunnel", seed=2, duration=4.5, lidar="hdl32", n_cols=N_COLS, t_rest=1.0)
     pipe, results = run_events(tun, arrival_events(tun))
     assert_finite(results)
@@ -858,7 +861,7 @@ def test_tunnel_no_nan_degeneracy_in_summary_bounded_error():
     m = ate_of(results, tun.gt)
     print(f"tunnel: {s['degenerate_scans']}/{len(results)} degenerate, ATE {m['ate_rmse_m']:.3f} m, "
           f"max {m['ate_max_m']:.3f} m")
-    assert m["ate_max_m"] < 2.0
+    assert m["ate_max_m"] < 0.3  # measured 0.14 m
 
 
 def _acc_fault(events, t0, t1, acc):
@@ -930,7 +933,7 @@ def test_after_a_divergence_reset_the_odometry_tracks_again(rec, diverged):
     d_est = np.linalg.norm(after[-1].p - after[0].p)
     print(f"after the reset: ATE {m['ate_rmse_m']:.3f} m, travelled {d_est:.2f} m (truth {d_gt:.2f} m)")
     assert m["ate_rmse_m"] < 0.5
-    assert abs(d_est - d_gt) < 0.3 * d_gt
+    assert abs(d_est - d_gt) < 0.15 * d_gt  # measured 0.06 d_gt
 
 
 # ------------------------------------------------------------------------------------------------ long runs
@@ -959,8 +962,8 @@ def test_map_pruned_to_det_range_while_moving(rec, events, baseline):
           f"{baseline[0].voxel_map.stats()['roots']}, pruned {st['pruned_roots']}")
     assert worst <= bound
     assert st["pruned_roots"] > 0
-    assert st["roots"] < 0.5 * baseline[0].voxel_map.stats()["roots"]
-    assert max(roots[len(roots) // 2:]) < 1.5 * max(roots[: len(roots) // 2])  # no growth with distance
+    assert st["roots"] < 0.2 * baseline[0].voxel_map.stats()["roots"]  # measured 0.08
+    assert max(roots[len(roots) // 2:]) < 1.2 * max(roots[: len(roots) // 2])  # no growth with distance
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -1095,7 +1098,7 @@ def test_longrun_short_run_end_to_end():
     assert sum(b["n"] for b in res["buckets"]) + res["scans_untimed"] == res["scans_processed"]
     assert res["scans_untimed"] <= res["counters"].get("scans_init_wait", 0)  # only scans held for the init
     assert all(b["rss_mb"] > 10 and b["scan_ms_mean"] > 0 for b in res["buckets"])
-    assert res["ate"]["ate_rmse_m"] < 0.1
+    assert res["ate"]["ate_rmse_m"] < 0.005  # measured 0.0024 m
 
 
 def test_nothing_outlives_a_run(rec, events):
