@@ -103,7 +103,7 @@ def test_truncated_bag_processes_what_is_readable(sim_recording, tmp_path, capsy
     s = json.loads(js.read_text())
     assert s["counters"]["bag_messages_skipped"] > 0
     waited = s["counters"]["scans_init_wait"]  # the static initialisation window has no poses
-    assert 0.3 * 50 - waited < s["scans_processed"] < 0.8 * 50 - waited  # the 5 s recording has 50 scans
+    assert 0.5 * 50 - waited < s["scans_processed"] < 0.7 * 50 - waited  # the 5 s recording has 50 scans
     assert "bag_messages_skipped=" in out  # and the printed summary says so
 
 
@@ -238,14 +238,14 @@ def test_replay_summary_json_fields(replayed):
     assert isinstance(s["scans"], int) and isinstance(s["scans_processed"], int)
     n_init = s["counters"].get("scans_skipped_init", 0)
     assert s["scans"] == 30 and 28 - n_init <= s["scans_processed"] <= s["scans"] - n_init  # 3 s at 10 Hz
-    assert abs(s["duration_s"] - 3.0) < 0.15 and s["wall_s"] > 0
+    assert abs(s["duration_s"] - 3.0) < 1e-6 and s["wall_s"] > 0
     for stage in STAGES:
         st = s["timing_ms"][stage]
         assert isinstance(st["mean"], float) and isinstance(st["p95"], float) and 0 <= st["mean"] <= st["p95"] * 1.5
     assert s["timing_ms"]["total"]["mean"] >= s["timing_ms"]["ieskf"]["mean"]
     assert isinstance(s["counters"], dict) and isinstance(s["map"], dict) and s["map"]
     assert s["mode"] == "log2i"  # the default mode
-    assert isinstance(s["ate_rmse_m"], float) and 0 < s["ate_rmse_m"] < 0.1
+    assert isinstance(s["ate_rmse_m"], float) and 0 < s["ate_rmse_m"] < 0.005  # measured 0.0023 m
 
 
 def test_replay_summary_always_reports_standard_counters(replayed):
@@ -264,5 +264,5 @@ def test_tum_output_and_eval_agree_with_summary(sim_dir, replayed, tmp_path, cap
     rc, out, _ = run(["eval", sim_dir / "groundtruth.tum", est, "--json", js], capsys)
     assert rc == 0
     m = json.loads(js.read_text())
-    assert abs(m["ate_rmse_m"] - s["ate_rmse_m"]) < 1e-4 + 1e-3 * s["ate_rmse_m"]
+    assert abs(m["ate_rmse_m"] - s["ate_rmse_m"]) < 1e-6  # the TUM file's rounding only
     assert m["n_matched"] == s["scans_processed"]

@@ -19,7 +19,7 @@ from loglio2_ros.core.config import Config, ConfigError  # noqa: E402
 from loglio2_ros.ros import markers as mk  # noqa: E402
 from loglio2_ros.ros import messages as conv  # noqa: E402
 
-ATE_BOUND_M = 0.03  # measured 0.002-0.003 m on this 5 s street recording (node and offline alike)
+ATE_BOUND_M = 0.0065  # measured 0.0032 m on this 5 s street recording (node and offline alike)
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -85,7 +85,7 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
     assert np.allclose([last.x, last.y, last.z], odo[-1][1])
     planes = _read_record(record, "/planes", MarkerArray)
     adds = [m for _, ma in planes for m in ma.markers if m.action == Marker.ADD]
-    assert len(planes) >= 2 and len(adds) > 20
+    assert len(planes) >= 2 and len(adds) > 2000
     for m in adds[:200]:
         q = np.array([m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w])
         assert abs(np.linalg.norm(q) - 1.0) < 1e-6
@@ -124,7 +124,7 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
     p_off = np.array([r.p for r in results])
     q_off = np.array([r.quat for r in results])
     assert np.allclose(t_off, est.t, atol=1e-9)
-    assert np.max(np.linalg.norm(p_off - est.xyz, axis=1)) < 1e-3
+    assert np.max(np.linalg.norm(p_off - est.xyz, axis=1)) < 1e-9  # the same run
     assert np.max(np.abs(np.abs(np.sum(q_off * est.quat, axis=1)) - 1.0)) < 1e-6
 
 
@@ -462,14 +462,14 @@ def test_registered_cloud_message_carries_the_input_intensity():
     a = structured_view(dense)
     xyz = np.stack([a["x"], a["y"], a["z"]], axis=1).astype(np.float64)
     d, idx = cKDTree(world(s.points)).query(xyz)
-    assert len(a) > 1000 and d.max() < 1e-4 and np.unique(idx).shape[0] == len(idx)
+    assert len(a) > 1000 and d.max() < 1e-5 and np.unique(idx).shape[0] == len(idx)
     np.testing.assert_array_equal(a["intensity"], s.intensity[idx])  # exact: each point's own
     b = structured_view(ds)
     cen, mean_i, cnt = _voxel_means(s.points[idx], s.intensity[idx], cfg.mapping.down_sample_size)
     d, g = cKDTree(world(cen)).query(np.stack([b["x"], b["y"], b["z"]], axis=1).astype(np.float64))
-    assert len(b) == len(cen) and d.max() < 1e-4
+    assert len(b) == len(cen) and d.max() < 1e-5  # float32 rounding of world coordinates
     np.testing.assert_allclose(b["intensity"], mean_i[g], rtol=1e-6)  # the voxel mean
-    assert np.count_nonzero(cnt[g] >= 2) > 100
+    assert np.count_nonzero(cnt[g] >= 2) > 350
     # without intensity the layout stays x, y, z
     plain = conv.cloud_msg(r.points_world, r.stamp)
     assert [f.name for f in plain.fields] == ["x", "y", "z"] and plain.point_step == 12

@@ -148,7 +148,7 @@ def test_base_pose_covariance_monte_carlo():
         errs.append(np.concatenate([Tb2[:3, 3] - Tb[:3, 3], so3.log(Tb2[:3, :3] @ Tb[:3, :3].T)]))
     emp = np.cov(np.array(errs).T)
     model = pose_covariance_world(b.cov6, b.R)
-    assert np.linalg.norm(emp - model) / np.linalg.norm(model) < 0.05
+    assert np.linalg.norm(emp - model) / np.linalg.norm(model) < 0.02  # measured 0.010
 
 
 def _odometry_and_tf(ctx, monkeypatch, overrides, ns=None):
@@ -464,7 +464,7 @@ def test_map_outputs_diagnostics_and_late_joiners(ros_context, sim_recording, tm
         assert wait_for(lambda: len(got["planes_late"]) > 0)
         first_late = got["planes_late"][0]
         adds = {m.id for m in first_late.markers if m.action == Marker.ADD}
-        assert len(adds) >= shown_before > 20  # the whole map, not the changes since the last message
+        assert len(adds) >= shown_before > 600  # the whole map, not the changes since the last message
         assert node.counters["planes_full_published"] >= 1
         # Laser_map: the accumulated map in the odom frame, transient-local
         lm = got["map_late"][-1]
@@ -543,4 +543,4 @@ def test_offline_replay_saves_the_map(sim_recording, tmp_path, capsys):
     assert f"map: {n} points written to {out}" in capsys.readouterr().out and n > 1000
     assert "# frame_id camera_init" in comments
     xyz = np.stack([f["x"], f["y"], f["z"]], 1)
-    assert np.isfinite(xyz).all() and np.unique(np.floor(xyz / 0.2), axis=0).shape[0] == n
+    assert np.isfinite(xyz).all() and np.unique(np.floor(xyz.astype(np.float64) / 0.2), axis=0).shape[0] == n  # the map's voxel keys
