@@ -87,8 +87,8 @@ def test_converges_to_true_pose_on_three_planes():
     x, P_post, info = ieskf.iterated_update(prior, P, _measure(pb, nn, qq), max_iter=10, eps=1e-9)
     assert info["converged"] and not info["skipped"] and not info["degenerate"]
     assert info["effective"] == pb.shape[0]
-    assert np.linalg.norm(x.p - true.p) < 1e-4
-    assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 1e-3
+    assert np.linalg.norm(x.p - true.p) < 3e-5
+    assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 8e-5
     assert np.linalg.norm(prior.p - true.p) > 0.3  # it did move
     assert np.all(np.linalg.eigvalsh(P_post) > 0)
     assert np.all(np.diag(P_post)[:6] < 0.05 * np.diag(P)[:6])
@@ -228,8 +228,8 @@ def test_single_ground_plane_is_degenerate_with_large_xy_variance():
     e = info["hessian_eigs"]["pos"]
     assert e[0] < 1e-6 * e[-1] and e.shape == (3,) and info["hessian_eigs"]["full"].shape == (6,)
     assert P_post[0, 0] > 0.99 * P[0, 0] and P_post[1, 1] > 0.99 * P[1, 1]  # x, y unobserved
-    assert P_post[2, 2] < 1e-3 * P[2, 2]  # z observed
-    assert abs(x.p[2] - true.p[2]) < 1e-3
+    assert P_post[2, 2] < 1e-4 * P[2, 2]  # z observed
+    assert abs(x.p[2] - true.p[2]) < 1e-5
     # the same filter with three planes is not degenerate
     true3, prior3, P3, pb3, nn3, qq3 = _scene(rng)
     _, _, info3 = ieskf.iterated_update(prior3, P3, _measure(pb3, nn3, qq3))
@@ -275,11 +275,11 @@ def test_weak_biased_direction_is_suppressed():
     x_s, P_s, i_s = ieskf.iterated_update(prior, P, fn, max_iter=6)
     x_k, P_k, i_k = ieskf.iterated_update(prior, P, fn, max_iter=6, suppress_ratio=0.0)
     assert i_s["n_suppressed"] == 1 and i_k["n_suppressed"] == 0 and i_s["degenerate"] and i_k["degenerate"]
-    assert abs(x_s.p[0] - prior.p[0]) < 1e-3 and P_s[0, 0] > 0.99 * P[0, 0]
-    assert abs(x_k.p[0] - prior.p[0]) > 0.05 and P_k[0, 0] < 0.5 * P[0, 0]
+    assert abs(x_s.p[0] - prior.p[0]) < 1.5e-4 and P_s[0, 0] > 0.99 * P[0, 0]
+    assert abs(x_k.p[0] - prior.p[0]) > 0.1 and P_k[0, 0] < 0.01 * P[0, 0]
     for x in (x_s, x_k):  # the observed directions converge either way
-        assert np.abs(x.p[1:] - true.p[1:]).max() < 1e-3
-        assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 0.05
+        assert np.abs(x.p[1:] - true.p[1:]).max() < 1.5e-4
+        assert np.degrees(np.linalg.norm(so3.log(x.R.T @ true.R))) < 0.012
 
 
 def _degenerate_linear_problem(rng, mix=0.0):

@@ -92,9 +92,9 @@ def test_noiseless_propagation_reproduces_pose_over_5s(in_g):
         t0 = t1
     assert t0 == 5.0
     pos_err = np.linalg.norm(state.p - mo.p(5.0))
-    assert pos_err < 0.005, pos_err  # spec: 1 cm; midpoint integration reaches ~0.1 mm at 200 Hz
-    assert rot_err_deg(state.R, mo.R(5.0)) < 0.02  # spec: 0.1 deg
-    assert np.linalg.norm(state.v - mo.v(5.0)) < 0.005
+    assert pos_err < 4e-4, pos_err  # spec: 1 cm; midpoint integration at 200 Hz: measured 0.2 mm
+    assert rot_err_deg(state.R, mo.R(5.0)) < 0.001  # spec: 0.1 deg; measured 0.0005 deg
+    assert np.linalg.norm(state.v - mo.v(5.0)) < 4e-4
     assert rot_err_deg(mo.R(0.0), mo.R(5.0)) > 60.0
     # the motion is not trivial: dead-reckoning without the quadratic/midpoint terms would fail
     assert np.linalg.norm(mo.p(5.0) - mo.p(0.0)) > 3.0
@@ -182,7 +182,7 @@ def test_gap_propagates_and_inflates_covariance():
     assert np.all(np.isfinite(P_g)) and s_g.is_finite()
     assert np.linalg.norm(s_g.p) < 1e-9  # held measurement at rest: still at rest
     for sl in (slice(0, 3), slice(3, 6), slice(6, 9)):
-        assert np.trace(P_g[sl, sl]) > 5.0 * np.trace(P_d[sl, sl])
+        assert np.trace(P_g[sl, sl]) > 15.0 * np.trace(P_d[sl, sl])
     # a trailing gap (IMU stops before the scan end) is also reported
     _, _, tr_e = imu.propagate(st, P0, _slice(dense, 0.0, 0.1), 0.0, 0.4, Q_REF, 1.0, last_sample=head)
     assert tr_e.gap_s == pytest.approx(0.3, abs=1e-9)
@@ -239,7 +239,7 @@ def test_static_initialisation_m_s2_and_g(unit, caplog):
     np.testing.assert_allclose(state.g, [0, 0, -G], atol=1e-12)
     # gravity-aligned world: the initial R maps the body's up direction to +z (roll/pitch recovered)
     up_body_true = R_true.T @ [0, 0, 1.0]
-    assert np.degrees(np.arccos(np.clip(state.R @ up_body_true @ [0, 0, 1.0], -1, 1))) < 0.05
+    assert np.degrees(np.arccos(np.clip(state.R @ up_body_true @ [0, 0, 1.0], -1, 1))) < 0.004  # deg
     assert abs(np.linalg.det(state.R) - 1) < 1e-12
     assert init.last_sample[0] == batch.t[-1]
     assert P.shape == (18, 18) and np.all(np.linalg.eigvalsh(P) > 0)
@@ -294,7 +294,7 @@ def test_undistortion_matches_exact_per_point_transform():
     expect = (pw - te) @ Re  # Re^T (pw - te), row-wise
     out = imu.undistort(pl, offs, t_start, traj, R_LI, t_LI)
     err = np.linalg.norm(out - expect, axis=1)
-    assert err.max() < 1e-3, err.max()
-    assert np.linalg.norm(pl - expect, axis=1).max() > 0.5  # without compensation it is far off
+    assert err.max() < 5e-6, err.max()
+    assert np.linalg.norm(pl - expect, axis=1).max() > 2.4  # without compensation it is far off
     with pytest.raises(ValueError):
         imu.undistort(pl[:3], np.array([0.0, np.nan, 0.1]), t_start, traj, R_LI, t_LI)

@@ -93,7 +93,7 @@ def test_ate_zero_for_rigidly_transformed_ground_truth():
     assert m2["ate_rmse_m"] < 1e-9 and m2["ate_max_m"] < 1e-9
     assert m2["coverage"] == 1.0 and m2["n_matched"] == idx.size
     assert m2["rel_drift_pct"] < 1e-8
-    assert 0.0 < m["ate_rmse_m"] < 0.02  # 2 ms shift at < 10 m/s
+    assert 0.0 < m["ate_rmse_m"] < 0.015  # 2 ms shift at < 10 m/s: measured 0.0075 m
 
 
 def test_ate_half_offset_matches_analytic_and_brute_force():
