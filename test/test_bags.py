@@ -132,7 +132,7 @@ def test_truncated_bag_yields_readable_prefix(recording, tmp_path, frac, caplog)
     for s in scans:
         k = int(round((s.stamp - T0) / 0.1))
         np.testing.assert_array_equal(s.points, truth["scans"][k][1].astype(np.float32))
-    assert len(recs) > frac * total * 0.6
+    assert len(recs) > frac * total * 0.8
 
 
 def test_unindexed_single_mcap_file_is_scanned(tmp_path):

@@ -52,10 +52,10 @@ def test_rigorous_matches_finite_differences():
         full = _fd_stats(P, C, normal)
         assert np.allclose(center, P.mean(0), rtol=0, atol=1e-12)
         assert np.allclose(evals, np.linalg.eigvalsh(np.cov(P.T, bias=True)), rtol=1e-10)
-        assert np.max(np.abs(full[:6, :6] - cov)) / np.max(np.abs(cov)) < 1e-4  # eq. (13)
+        assert np.max(np.abs(full[:6, :6] - cov)) / np.max(np.abs(cov)) < 1e-6  # eq. (13)
         nn = full[:3, :3]
-        assert np.max(np.abs(nn - cov[:3, :3])) / np.max(np.abs(nn)) < 1e-4
-        assert np.max(np.abs(full[:3, 3:6] - cov[:3, 3:6])) / np.max(np.abs(full[:3, 3:6])) < 1e-4
+        assert np.max(np.abs(nn - cov[:3, :3])) / np.max(np.abs(nn)) < 1e-6
+        assert np.max(np.abs(full[:3, 3:6] - cov[:3, 3:6])) / np.max(np.abs(full[:3, 3:6])) < 1e-6
         assert np.allclose(eigvar, np.diag(full)[6:], rtol=1e-4, atol=0)  # eq. (11)
         # flipping the normal flips the n-q blocks, as finite differences with the other sign say
         evecs = np.zeros((3, 3))
@@ -63,7 +63,7 @@ def test_rigorous_matches_finite_differences():
         c6 = cov.copy()
         plane_flip_normal_nb(evecs, c6)
         flipped = _fd_stats(P, C, -normal)
-        assert np.max(np.abs(flipped[:6, :6] - c6)) / np.max(np.abs(c6)) < 1e-4
+        assert np.max(np.abs(flipped[:6, :6] - c6)) / np.max(np.abs(c6)) < 1e-6
     with pytest.raises(ValueError):
         rigorous_plane_covariance(P[:2], C[:2])
     with pytest.raises(ValueError):
@@ -119,7 +119,7 @@ def test_one_lufa_step_close_to_rigorous():
     sign = np.sign(U_r[:, 0] @ evecs[:, 0])
     C6_r[:3, 3:] *= sign
     C6_r[3:, :3] *= sign
-    assert np.max(np.abs(cov6 - C6_r)) / np.max(np.abs(C6_r[:3, :3])) < 1e-3
+    assert np.max(np.abs(cov6 - C6_r)) / np.max(np.abs(C6_r[:3, :3])) < 3e-5  # measured 1.1e-5
     assert np.allclose(cov6[3:, 3:], C6_r[3:, 3:], rtol=1e-12)  # eq. (19) is exact
     assert np.allclose(eigvar, ev_r, rtol=2e-3)
     # the old-point Jacobians are rescaled, not recomputed: the step is not exact
@@ -147,8 +147,8 @@ def test_lufa_accuracy_on_unseen_planes(seed):
             res["trace_lufa"][j], res["eigvar_lufa"][j] = np.trace(plane.cov[:3, :3]), plane.eigenvalue_var
     errs = relative_errors(res, 200)
     for name, e in errs.items():
-        assert np.median(e) <= 0.03, (name, np.median(e))
-        assert np.percentile(e, 95) <= 0.15, (name, np.percentile(e, 95))
+        assert np.median(e) <= 0.011, (name, np.median(e))  # measured 0.0052 at most
+        assert np.percentile(e, 95) <= 0.06, (name, np.percentile(e, 95))  # measured 0.031 at most
     assert plane.lufa_updates > 400  # LUFA did most of the work after n_min
     # at n_max the plane is recomputed rigorously and frozen
     assert plane.count == 1000 and plane.frozen

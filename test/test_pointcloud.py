@@ -393,7 +393,7 @@ def test_real_ouster_os1_128_bytes():
         if rng_mm == 0:  # an invalid return: zeros
             assert (x, y, z, t_ns) == (0.0, 0.0, 0.0, 0)
         else:
-            assert abs(math.sqrt(x * x + y * y + z * z) - rng_mm * 1e-3) < 0.05  # range to the lens, not the origin
+            assert abs(math.sqrt(x * x + y * y + z * z) - rng_mm * 1e-3) < 0.0025  # range to the lens, not the origin (measured 1.1 mm)
             assert scan.stamp + scan.time[i] == pytest.approx(stamp + t_ns * 1e-9, abs=1e-6)
     zero = ~np.any(scan.points != 0.0, axis=1)
     assert 0.15 < zero.mean() < 0.22  # this scan: 18 % invalid returns

@@ -127,7 +127,7 @@ def test_noisy_scene_agrees_with_brute_force_pca():
     assert len(diff) > 1400
     # each method is ~2.4 deg off the truth at 1 cm noise; they agree with each other much better
     assert np.median(err_fals) > 1.0
-    assert np.median(diff) < 1.0
+    assert np.median(diff) < 0.7  # deg, measured 0.35
     assert np.median(diff) < 0.3 * np.median(err_fals)
 
 
@@ -139,7 +139,7 @@ def test_median_filter_reduces_noise():
     check_basic(N5, s["points"])
     e1 = np.median(angle_deg(N1[inner], s["normal"][inner]))
     e5 = np.median(angle_deg(N5[inner], s["normal"][inner]))
-    assert e5 < 2.0
+    assert e5 < 1.1  # deg, measured 0.53
     assert e5 < 0.5 * e1
 
 
@@ -225,9 +225,9 @@ def test_holes_exact_vs_reference_approximation():
     N = estimate_normals(P, Rg, N_RINGS, N_COLS)
     m = inner & np.isfinite(N[:, 0])
     assert m.sum() > 0.95 * inner.sum()
-    assert angle_deg(N[m], T[m]).max() < 1e-3
+    assert angle_deg(N[m], T[m]).max() < 2e-6
     Na = estimate_normals(P, Rg, N_RINGS, N_COLS, include_empty=True)
-    assert np.median(angle_deg(Na[m], T[m])) > 5.0
+    assert np.median(angle_deg(Na[m], T[m])) > 15.0  # deg, measured 30
     # on an image without holes both forms are the same least squares
     full = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS, include_empty=True)
     ref = estimate_normals(s["points"], s["ring"], N_RINGS, N_COLS)
@@ -255,7 +255,7 @@ def test_select_gives_the_same_normals_as_the_full_image():
     assert part.shape == (len(sel), 3)
     assert np.array_equal(np.isnan(full), np.isnan(part))
     assert np.nanmax(np.abs(full - part)) == 0.0
-    assert np.isfinite(part[:, 0]).mean() > 0.8
+    assert np.isfinite(part[:, 0]).mean() > 0.995
 
 
 def _brute_force_fals(points, ring, half, min_valid, include_empty, idx):

@@ -98,7 +98,7 @@ def test_box_room_planes_recovered(room_maps):
         theta.append(np.arccos(min(1.0, abs(n[axis]))))
         tr_nn.append(np.trace(pl["cov6"][i][:3, :3]))
         count.append(pl["count"][i])
-        assert abs(pl["center"][i, axis] - off) < 0.01
+        assert abs(pl["center"][i, axis] - off) < 0.0015  # measured 0.65 mm at most
         # oriented towards the sensor (inside of the room)
         assert np.dot(n, SENSOR - pl["center"][i]) > 0
         checked.add(walls[0])
@@ -106,8 +106,8 @@ def test_box_room_planes_recovered(room_maps):
     assert checked == set(range(6))
     assert theta.size > 50
     # well-supported planes within 0.5 deg; every plane consistent with its own normal covariance
-    assert (count >= 150).sum() > 30
-    assert np.degrees(theta[count >= 150]).max() < 0.5
+    assert (count >= 150).sum() > 38
+    assert np.degrees(theta[count >= 150]).max() < 0.4  # measured 0.18 deg
     assert np.all(theta < 4.0 * np.sqrt(tr_nn))
     assert 0.5 < np.mean(theta ** 2 / tr_nn) < 2.0          # E[theta^2] = tr(Sigma_nn)
     st = vm.stats()
@@ -134,8 +134,8 @@ def test_lufa_vs_rigorous_same_input(room_maps):
     tr_a = np.trace(pa["cov6"][ia_][big][:, :3, :3], axis1=1, axis2=2)
     tr_b = np.trace(pb["cov6"][ib_][big][:, :3, :3], axis1=1, axis2=2)
     rel = np.abs(tr_a / tr_b - 1.0)
-    assert np.median(rel) < 0.03, np.median(rel)
-    assert np.percentile(rel, 95) < 0.15
+    assert np.median(rel) < 0.002, np.median(rel)  # measured 0.0008
+    assert np.percentile(rel, 95) < 0.03  # measured 0.015
     assert np.median(rel) > 0                      # really approximated, not a copy of the recompute
     # centre covariance: eq. (19) is exact
     np.testing.assert_allclose(pa["cov6"][ia_][big][:, 3:, 3:], pb["cov6"][ib_][big][:, 3:, 3:], rtol=1e-9)
