@@ -51,7 +51,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "odom_node = loglio2_ros.ros.odom_node:main",
+            "odom_node = loglio2_ros.ros.odom_node:run",
             "loglio2 = loglio2_ros.cli:main",
         ],
     },

@@ -218,7 +218,7 @@ def init(self, *args, **kwargs):
         self._lock.notify_all()
 
 odom_node.OdomNode.__init__ = init
-sys.exit(odom_node.main([]))
+odom_node.run([])
 """
 
 

@@ -30,6 +30,7 @@ import collections
 import copy
 import dataclasses
 import logging
+import os
 import signal
 import sys
 import threading
@@ -825,5 +826,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
+def run(argv: Optional[Sequence[str]] = None) -> None:
+    """Process entry point (the `odom_node` executable): `main`, the exit handlers, then the process ends without
+    Python's module teardown (about a second with rclpy and numba loaded), so a stop stays within its bound."""
+    import atexit
+
+    rc = main(argv)
+    atexit._run_exitfuncs()  # the warm-up helper is stopped there
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
