@@ -1,4 +1,4 @@
-"""`loglio2 bench pipeline`'s map update by mode (issue 4's comparison): the modes really differ in how the
+"""`loglio2 bench pipeline`'s map update by mode: the modes really differ in how the
 planes are updated, and each reports a plausible map-update time and ATE."""
 import pytest
 

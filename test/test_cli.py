@@ -1,4 +1,4 @@
-"""The `loglio2` command line (issue 7 Deliver 4, issue 5 summary JSON): expected failures are one line on
+"""The `loglio2` command line: expected failures are one line on
 stderr with a non-zero exit and no traceback; `sim` -> `replay --offline` -> `eval` produces the summary JSON.
 
 Most cases call `loglio2_ros.cli.main(argv)` in-process (an uncaught exception fails the test, so "no
@@ -19,7 +19,7 @@ import pytest
 from loglio2_ros.cli import main
 
 STAGES = ("preprocess", "undistort", "ieskf", "map_update", "total")
-# what the summary must always report, zero or not (issue 7 Targets: nothing dropped silently)
+# what the summary must always report, zero or not (nothing dropped silently)
 STANDARD_COUNTERS = ("nan_points", "blind_points", "scans_skipped_empty", "imu_dropped_nan",
                      "imu_dropped_out_of_order", "imu_dropped_saturated", "resets", "degenerate_scans",
                      "bag_messages_skipped")

@@ -117,7 +117,7 @@ def test_every_shipped_params_file_loads(name):
     assert cfg.preprocess.scan_line in (16, 32, 64)
 
 
-# the reference LOG-LIO2 config/m2dgr.yaml as anchors §1.2 lists it (ROS 1 layout: groups at the top level)
+# the reference LOG-LIO2 config/m2dgr.yaml as published (ROS 1 layout: groups at the top level)
 M2DGR_REFERENCE = """
 common: {lid_topic: /velodyne_points, imu_topic: /handsfree/imu, time_sync_en: false, lidar_time_offset: 0.0}
 preprocess: {lidar_type: 2, scan_line: 32, scan_rate: 10, timestamp_unit: 2, Horizon_SCAN: 1800, blind: 2,

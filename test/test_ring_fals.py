@@ -1,4 +1,4 @@
-"""Ring FALS normals (paper §VI-A, anchors §2.2(i)) on range images of an ideal spinning LiDAR."""
+"""Ring FALS normals (paper §VI-A) on range images of an ideal spinning LiDAR."""
 import numpy as np
 import pytest
 

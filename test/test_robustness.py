@@ -1,4 +1,4 @@
-"""Robustness of the offline runner and the pipeline (issue 7, offline side): bad clouds, bad IMU streams,
+"""Robustness of the offline runner and the pipeline (offline side): bad clouds, bad IMU streams,
 time faults, damaged bags, estimation faults, long-run bounds, determinism and config validation.
 
 Every case runs a short reduced recording (600 columns, 4.5 s) through `Pipeline` directly, through

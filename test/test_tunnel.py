@@ -1,4 +1,4 @@
-"""Near-degenerate tunnel (issue 5 target, issue 7 item 5): degeneracy handling of the iEKF and the pipeline.
+"""Near-degenerate tunnel: degeneracy handling of the iEKF and the pipeline.
 
 Pinned here: the Schmidt freeze of the weak axis, the zero-velocity updates of the initial rest, the rows
 aligned with a weak axis (degeneracy-aware point selection) that keep their information there, the feature

@@ -59,7 +59,7 @@ def test_eq5_matches_slow_form():
 
 
 def test_reference_magnitudes_and_clamps():
-    # anchors §2.1 worked magnitudes (M2DGR defaults)
+    # worked magnitudes of the reference code with the M2DGR defaults
     ray = np.array([1.0, 0.0, 0.0])
     n45 = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)
     c = point_covariance(10 * ray[None], SD, SW, n45[None], None, 0.005, 0.5, 0.005)[0]

@@ -183,7 +183,7 @@ def test_corner_splits_without_losing_points(staged):
     assert st["splits"] >= 1
     assert st["voxels_per_layer"][1] >= 2
     assert st["points_absorbed"] == total
-    assert st["points_in_leaves"] == total       # every buffered point reached a leaf (anchors §7.11)
+    assert st["points_in_leaves"] == total       # every buffered point reached a leaf 
     assert st["points_stored"] == total
     pl = vm.planes()
     # the four half-size children (2 floor, 2 wall halves along y) are planes holding every point

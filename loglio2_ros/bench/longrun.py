@@ -1,4 +1,4 @@
-"""`loglio2 bench longrun`: memory and per-scan time over a long simulated run (issue 7 Deliver 6).
+"""`loglio2 bench longrun`: memory and per-scan time over a long simulated run.
 
 Not a paper section: it checks that the odometry of §VI can run for hours. A campus loop (laps of a
 ~160 m loop at 3-7 m/s) is simulated *lazily*: trajectory, scene and IMU stream are made up front (small),

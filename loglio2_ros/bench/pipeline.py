@@ -3,7 +3,7 @@
 Prints (and writes as JSON): per-stage mean/p95 ms, scans per second, real-time factor, peak RSS; the JIT
 warm-up of a fresh process with a cold and with a warm numba cache (measured in subprocesses, so it is not
 hidden in the first scans); per-scan time vs points per scan (downsampling leaf 0.2-1.0 m) and vs elapsed time;
-the map update of each `odometry.mode` on one recording (LUFA vs the rigorous plane covariance, issue 4).
+the map update of each `odometry.mode` on one recording (LUFA vs the rigorous plane covariance).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The one typed configuration of loglio2_ros: defaults in code, ROS 2 params YAML with the anchors' dotted names.
+"""The one typed configuration of loglio2_ros: defaults in code, ROS 2 params YAML with the reference systems' (LOG-LIO2, FAST-LIO, PV-LIO) dotted names.
 
 Groups and key names follow LOG-LIO2 / PV-LIO / FAST-LIO2 (`common.lid_topic`, `mapping.voxel_size`,
 `noise_model.ranging_cov`, `cov_incremental.normal_cov_incre_min`, ...) so their users recognise them;

@@ -1,5 +1,5 @@
 """Scan pre-processing (paper §VI-A): finite/blind/decimation filters, per-point times, Ring FALS
-normals on all raw points, time sorting, and the voxel-grid downsampling of §VI / anchors §1.1.
+normals on all raw points, time sorting, and the voxel-grid downsampling of §VI (as the reference LOG-LIO2 code pre-processes).
 
 Input is a `Scan` whose `time` is already in seconds (the unit is detected in `io.pointcloud`).
 Every point that is dropped is counted in `PreprocessedScan.counters`.
@@ -68,7 +68,7 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
                max_range=math.inf, fals_window=3, fals_median=5, *, scan_rate=10.0, deskewed=False,
                time_from_azimuth=True, ring_recovery="auto", normal_method="auto",
                tag_filter="noise") -> PreprocessedScan:
-    """Filter one scan and attach Ring FALS normals (anchors §1.1 "Preprocessing", §2.2(i)).
+    """Filter one scan and attach Ring FALS normals (paper §VI-A).
 
     Order: Livox clouds (scan.tag) lose the points their tags flag (`livox_tags.tag_keep`, mode
     `tag_filter`; counted in noise_tag_points) -> rings from the cloud or, if absent, recovered
@@ -445,11 +445,11 @@ _workspace = threading.local()  # the hash table, kept between scans per thread
 
 
 def voxel_downsample(points, times, normals, leaf, intensity=None):
-    """Voxel-grid downsampling (PCL VoxelGrid as in the reference, anchors §1.1 step 6), normals kept unit.
+    """Voxel-grid downsampling (PCL VoxelGrid, as the reference code downsamples), normals kept unit.
 
     One output point per occupied leaf voxel (key floor(p / leaf)): the centroid of its members,
     their mean time, and the mean of their valid normals renormalised to unit length (NaN when no
-    member has a normal; the reference leaves the averaged normal unnormalised, anchors §7.8).
+    member has a normal; the reference code leaves the averaged normal unnormalised).
     Outputs are sorted by time ascending (equal times by voxel key). leaf == 0 returns time-sorted copies.
     Returns (points, times, normals), plus intensity (mean per voxel) when `intensity` is given.
     """

@@ -1,6 +1,6 @@
 """Bag files through rosbags only: read ROS 2 (sqlite3, mcap) and ROS 1 bags, write all three.
 
-Offline input of the pipeline (DESIGN.md §3 `loglio2 replay`, `loglio2 sim`): PointCloud2 and
+Offline input of the pipeline (`loglio2 replay`, `loglio2 sim`): PointCloud2 and
 Imu messages become light numpy records in bag time order; the writer produces the
 recordings the simulator and `--record` emit. No rclpy here.
 """

@@ -1,6 +1,6 @@
 """Livox CustomMsg (livox_ros_driver2 ROS 2, livox_ros_driver ROS 1) <-> numpy and -> canonical `Scan`.
 
-Input side of the pipeline (DESIGN.md §1) for the Livox driver's default output: a CustomMsg carries a
+Input side of the pipeline for the Livox driver's default output: a CustomMsg carries a
 `timebase` (ns) and per point `offset_time` (ns from the timebase), x y z, reflectivity, tag and line. The
 message definitions are the driver's published .msg text, registered into the rosbags typestores, so bags
 read and write without the driver installed. The scan it becomes is the one the driver's PointCloud2

@@ -74,7 +74,7 @@ RUNTIME_KEYS = ("publish.planes_rate", "publish.map_rate", "publish.planes_full_
 IMU_BUFFER_MAX = 100_000  # samples waiting for the worker (~8 min at 200 Hz); beyond that the oldest go
 ERROR_LOG_PERIOD_S = 5.0
 STOP_TIMEOUT_S = 1.5  # how long stop() waits for the scan in progress (main() uses MAIN_STOP_TIMEOUT_S)
-MAIN_STOP_TIMEOUT_S = 0.5  # SIGINT/SIGTERM: join the worker this long (a scan takes ~25 ms); exit within 2 s
+MAIN_STOP_TIMEOUT_S = 0.5  # SIGINT/SIGTERM: join the worker this long (many scan periods); exit within 2 s
 PUBLISH_WAIT_S = 0.5  # destroy_node() waits this long for a publication in progress
 MARKER_COUNTERS = ("markers_added", "markers_deleted", "planes_skipped_invalid")  # PlaneMarkers.counters
 
@@ -127,7 +127,7 @@ def declare_config(node: Node) -> Config:
     """Declare every config key (with its description) on `node`, read the values back, validate.
 
     Declared with dynamic typing, so `1` in a YAML for a float key is accepted (Config converts it);
-    any remaining type problem becomes a ConfigError naming the key. The anchors' names of our keys
+    any remaining type problem becomes a ConfigError naming the key. The reference systems' names of our keys
     (REFERENCE_ALIASES) are read as ours; other unknown names are warned about with the reason.
     """
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
