@@ -223,12 +223,12 @@ def _dispatch(args, parser) -> int:
     from loglio2_ros.io.bags import BagError
     from loglio2_ros.io.trajectory import TrajectoryError
     from loglio2_ros.bench import BenchError
-    from loglio2_ros.ros.replay import ReplayError  # rclpy is imported only when a node replay starts
+    from loglio2_ros.ros.node_replay import ReplayError  # rclpy is imported only when a node replay starts
 
     expected = (ConfigError, BagError, TrajectoryError, ReplayError, BenchError)
     try:
         if args.command == "demo":
-            from loglio2_ros.replay import run_demo
+            from loglio2_ros.offline import run_demo
             return run_demo(args)
         if args.command == "sim":
             from loglio2_ros.sim import run_cli
@@ -240,9 +240,9 @@ def _dispatch(args, parser) -> int:
                 if node_only:
                     raise UserError(f"{', '.join(node_only)} only apply to the replay into the ROS 2 node "
                                     "(drop --offline)")
-                from loglio2_ros.replay import run_offline
+                from loglio2_ros.offline import run_offline
                 return run_offline(args)
-            from loglio2_ros.ros.replay import run_node_replay
+            from loglio2_ros.ros.node_replay import run_node_replay
             return run_node_replay(args)
         if args.command == "eval":
             from loglio2_ros.io.trajectory import run_cli

@@ -70,7 +70,7 @@ def warm_back_half() -> None:
 def _warm_pipeline(mode: str, rec) -> None:
     """One offline pipeline run in `mode` on a short recording: every kernel of that mode, with its signatures."""
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import run_pipeline_on_recording
+    from loglio2_ros.offline import run_pipeline_on_recording
 
     cfg = Config.from_flat(rec.params)
     cfg.odometry.mode = mode

@@ -107,7 +107,7 @@ def test_our_side_of_the_harness(tiny):
     assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.05
     ms = np.asarray(run.scan_ms)
     assert np.all(np.isfinite(ms)) and np.all(ms > 0)
-    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.offline import ate_of, run_pipeline_on_recording
     from loglio2_ros.core.config import Config
 
     # honest defaults: the default Config with the recording's sensor keys, none of its noise keys

@@ -252,7 +252,7 @@ def test_custom_msg_and_pointcloud2_bags_give_the_same_trajectory(avia_bags):
     from pathlib import Path
 
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import run_pipeline_on_bag
+    from loglio2_ros.offline import run_pipeline_on_bag
 
     rec, paths = avia_bags
     cfg = Config.from_yaml(Path(__file__).parents[1] / "config" / "livox_avia.yaml", overrides={

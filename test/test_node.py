@@ -52,8 +52,8 @@ def test_node_replay_accuracy_outputs_and_offline_match(sim_recording, tmp_path)
     from visualization_msgs.msg import Marker, MarkerArray
 
     from loglio2_ros.io.trajectory import Trajectory, evaluate, read_tum
-    from loglio2_ros.replay import run_pipeline_on_bag
-    from loglio2_ros.ros.replay import NodeReplay
+    from loglio2_ros.offline import run_pipeline_on_bag
+    from loglio2_ros.ros.node_replay import NodeReplay
 
     cfg, msgs = _bag_messages(sim_recording)
     record = str(tmp_path / "out.mcap")
@@ -227,7 +227,7 @@ def _imu_variant(raw_imu, nan=False):
 
 @pytest.mark.timeout(240)
 def test_bad_input_keeps_node_alive_and_counted(sim_recording):
-    from loglio2_ros.ros.replay import NodeReplay
+    from loglio2_ros.ros.node_replay import NodeReplay
 
     cfg, msgs = _bag_messages(sim_recording)
     lid, imu = cfg.common.lid_topic, cfg.common.imu_topic
@@ -272,7 +272,7 @@ def test_bad_input_keeps_node_alive_and_counted(sim_recording):
 
 @pytest.mark.timeout(180)
 def test_paced_replay_publishes_clock_and_counts_drops(sim_recording):
-    from loglio2_ros.ros.replay import NodeReplay
+    from loglio2_ros.ros.node_replay import NodeReplay
 
     cfg, msgs = _bag_messages(sim_recording)
     cfg = cfg.replace(**{"publish.scan_queue_size": 2})
@@ -622,7 +622,7 @@ def test_plane_marker_counters_are_node_counters(ros_context, monkeypatch):
 
 def test_replay_rate_must_be_positive(tmp_path, capsys):
     from loglio2_ros.cli import main
-    from loglio2_ros.ros.replay import ReplayError, run_node_replay
+    from loglio2_ros.ros.node_replay import ReplayError, run_node_replay
 
     for bad in (0.0, -2.0, float("nan"), float("inf")):
         with pytest.raises(ReplayError, match=r"^--rate must be a finite number > 0"):

@@ -20,7 +20,7 @@ import pytest
 from loglio2_ros.core.config import Config
 from loglio2_ros.core.measurements import Scan
 from loglio2_ros.core.odometry import Pipeline
-from loglio2_ros.replay import ate_of, run_pipeline_on_bag
+from loglio2_ros.offline import ate_of, run_pipeline_on_bag
 from loglio2_ros.sim import generate
 
 N_COLS = 600

@@ -245,7 +245,7 @@ def test_pipeline_without_a_time_field_keeps_its_accuracy():
 
     from loglio2_ros.core.config import Config
     from loglio2_ros.core.odometry import Pipeline
-    from loglio2_ros.replay import ate_of
+    from loglio2_ros.offline import ate_of
 
     rec = generate("street", 3, 4.0, lidar="hdl32", n_cols=600)
     keys = ("common.lid_topic", "common.imu_topic", "preprocess.lidar_type", "preprocess.scan_line",

@@ -8,7 +8,7 @@ import pytest
 from loglio2_ros.core import ieskf, startup
 from loglio2_ros.core.config import Config, StartupConfig
 from loglio2_ros.core.measurements import ImuSamples
-from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+from loglio2_ros.offline import ate_of, run_pipeline_on_recording
 from loglio2_ros.sim import generate
 
 # the sensor keys only: everything else is the default configuration

@@ -217,7 +217,7 @@ def test_static_identical_scans_do_not_drift():
     """A static sensor seeing the same tunnel scan 15 times stays put: with the weak axis left to the prediction
     (Schmidt update) nothing moves p/v along it."""
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import run_pipeline_on_recording
+    from loglio2_ros.offline import run_pipeline_on_recording
     from loglio2_ros.sim import generate
 
     rec = generate("tunnel", seed=0, duration=3.0, lidar="hdl32", n_cols=900)
@@ -279,7 +279,7 @@ def test_tunnel_20s_stays_on_the_axis():
     """20 s in the simulated tunnel (seed 3, unseen by the tuning; hdl32): the axis is pinned by the end faces
     of the wall cabinets (rows aligned with the weak axis) and the initial rest (zero-velocity updates)."""
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.offline import ate_of, run_pipeline_on_recording
     from loglio2_ros.sim import generate
 
     rec = generate("tunnel", seed=3, duration=20.0, lidar="hdl32")
@@ -300,7 +300,7 @@ def test_tunnel_20s_pvlio_keeps_the_axis():
     hysteresis (ieskf.WEAK_HOLD_FACTOR) keeps the axis held, so the plain update does not drag it with a
     shrinking P and the end faces' rows stay in."""
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+    from loglio2_ros.offline import ate_of, run_pipeline_on_recording
     from loglio2_ros.sim import generate
 
     rec = generate("tunnel", seed=0, duration=20.0, lidar="hdl32")

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from loglio2_ros.core.config import Config
-from loglio2_ros.replay import ate_of, run_pipeline_on_recording
+from loglio2_ros.offline import ate_of, run_pipeline_on_recording
 from loglio2_ros.sim import generate
 
 CONFIGS = {"avia": "livox_avia.yaml", "mid360": "mid360.yaml", "hdl32": "velodyne32.yaml"}

@@ -32,8 +32,8 @@ def run_cli(args) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     from loglio2_ros.core.config import Config
     from loglio2_ros.io.bags import open_bag
-    from loglio2_ros.replay import run_pipeline_on_bag
-    from loglio2_ros.ros.replay import NodeReplay
+    from loglio2_ros.offline import run_pipeline_on_bag
+    from loglio2_ros.ros.node_replay import NodeReplay
 
     tmp = None
     if args.bag is None:

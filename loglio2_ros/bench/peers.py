@@ -58,7 +58,7 @@ import numpy as np
 
 from loglio2_ros.bench import BenchError
 from loglio2_ros.core.config import DEFAULT_MODE
-from loglio2_ros.replay import arrival_order, scan_end  # noqa: F401 (the harness's event order, re-exported)
+from loglio2_ros.offline import arrival_order, scan_end  # noqa: F401 (the harness's event order, re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,7 @@ def run_ours(rec, cfg=None, mode: Optional[str] = None, name: Optional[str] = No
     """Our pipeline on the recording (`replay.run_pipeline_on_recording`); by default the default `Config`
     with the recording's sensor keys only (`sensor_params`)."""
     from loglio2_ros.core.config import Config
-    from loglio2_ros.replay import run_pipeline_on_recording
+    from loglio2_ros.offline import run_pipeline_on_recording
 
     source = "given Config"
     if cfg is None:

@@ -66,7 +66,7 @@ def warmup_seconds(per_kernel: bool = False):
     """Time to run a fresh pipeline on a tiny recording (all kernels compiled or loaded from the cache).
 
     per_kernel=True -> (seconds, {kernel: compile seconds}) with the compile time of each top-level kernel."""
-    from loglio2_ros.replay import run_pipeline_on_recording
+    from loglio2_ros.offline import run_pipeline_on_recording
     from loglio2_ros.sim import generate
 
     rec = generate("street", seed=123, duration=2.6, lidar="hdl32")  # the simulator's own JIT is not counted
@@ -123,7 +123,7 @@ def _stage_stats(timings) -> dict:
 
 
 def run_once(rec, cfg: Config, skip: int = 3) -> dict:
-    from loglio2_ros.replay import ate_of, peak_rss_mb, run_pipeline_on_recording
+    from loglio2_ros.offline import ate_of, peak_rss_mb, run_pipeline_on_recording
 
     pipeline, results, wall = run_pipeline_on_recording(rec, cfg, on_result=None)
     for k in pipeline.timings:
@@ -189,7 +189,7 @@ def run_cli(args) -> int:
         print(f"    cold compile {sec:6.2f} s  {mod}")
 
     if args.bag:  # a given recording: timing of that bag only
-        from loglio2_ros.replay import run_pipeline_on_bag
+        from loglio2_ros.offline import run_pipeline_on_bag
 
         cfg = Config.from_yaml(args.params) if args.params else Config()
         pipeline, results, wall, duration = run_pipeline_on_bag(args.bag, cfg, progress=False)

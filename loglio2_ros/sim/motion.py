@@ -208,7 +208,7 @@ class MotionState:
 
 
 @dataclass
-class Trajectory:
+class Motion:
     """Analytic body trajectory; `evaluate(t)` gives exact pose and derivatives."""
 
     kind: str
@@ -278,8 +278,8 @@ def _curve_at_start(path):
 
 
 def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_rest: float = 2.0,
-                    initial_speed: float = 0.0) -> Trajectory:
-    """Trajectory for a scene: vehicle for street/campus/tunnel, hand-held walking for indoor.
+                    initial_speed: float = 0.0) -> Motion:
+    """The motion of a scene: vehicle for street/campus/tunnel, hand-held walking for indoor.
 
     initial_speed > 0 (with t_rest = 0) starts moving at that speed along a bend of the path; the
     speed then wanders from there like the scene's usual speed profile.
@@ -312,7 +312,7 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
                                 [rng.uniform(0, 2 * np.pi)])
         if v0 > 0.0:
             _curve_at_start(path)
-        traj = Trajectory("vehicle", path, prof, v_ref=hi, z0=VEHICLE_HEIGHT,
+        traj = Motion("vehicle", path, prof, v_ref=hi, z0=VEHICLE_HEIGHT,
                           pitch_off=Sines.random(rng, (0.002, 0.008), (0.8, 2.0), 2),
                           roll_off=Sines.random(rng, (0.003, 0.012), (0.7, 1.8), 2),
                           heave=Sines.random(rng, (0.002, 0.006), (1.0, 2.5), 2),
@@ -320,7 +320,7 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
     elif scene == "campus":
         path = LoopPath(0.0, 0.0, 30.0, 20.0, harm_amp=[rng.uniform(0.01, 0.03)], harm_n=[3.0],
                         harm_phase=[rng.uniform(0, 2 * np.pi)])
-        traj = Trajectory("vehicle", path, prof, v_ref=hi, z0=VEHICLE_HEIGHT,
+        traj = Motion("vehicle", path, prof, v_ref=hi, z0=VEHICLE_HEIGHT,
                           pitch_off=Sines.random(rng, (0.002, 0.008), (0.8, 2.0), 2),
                           roll_off=Sines.random(rng, (0.003, 0.012), (0.7, 1.8), 2),
                           heave=Sines.random(rng, (0.002, 0.006), (1.0, 2.5), 2),
@@ -329,7 +329,7 @@ def make_trajectory(scene: str, rng: np.random.Generator, duration: float, t_res
         path = LoopPath(0.0, 0.0, 9.0, 5.0, harm_amp=[rng.uniform(0.02, 0.05)], harm_n=[2.0],
                         harm_phase=[rng.uniform(0, 2 * np.pi)])
         step_hz = rng.uniform(1.7, 2.0)
-        traj = Trajectory("handheld", path, prof, v_ref=1.2, z0=HANDHELD_HEIGHT,
+        traj = Motion("handheld", path, prof, v_ref=1.2, z0=HANDHELD_HEIGHT,
                           yaw_off=Sines.random(rng, (0.15, 0.3), (0.1, 0.35), 2),
                           pitch_off=Sines([rng.uniform(0.02, 0.04), rng.uniform(0.05, 0.1)],
                                           [step_hz, rng.uniform(0.1, 0.3)], rng.uniform(0, 2 * np.pi, 2)),

@@ -17,7 +17,7 @@ from ..core import so3
 from ..core.measurements import ImuSamples, Scan
 from .imu import GRAVITY, ImuNoise, simulate_imu
 from .lidar import LidarModel, LidarNoise, get_model, simulate_sweep
-from .motion import Trajectory, make_trajectory
+from .motion import Motion, make_trajectory
 from .scenes import SCENES, Scene, add_dynamic_objects, add_vegetation, build_scene
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ class Recording:
     params: dict
     meta: dict = field(default_factory=dict)
     scene: Scene = None
-    trajectory: Trajectory = None
+    trajectory: Motion = None
     model: LidarModel = None
     bias: dict = field(default_factory=dict)
     truth: dict = field(default_factory=dict)

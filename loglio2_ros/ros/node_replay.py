@@ -8,7 +8,7 @@ Flow control without `--rate`: the IMU up to a scan's end is published (and rece
 the scan, and the next scan goes out only once the node has handled the previous one, so no scan is lost.
 With `--rate R` the bag is paced by its own time at R x real time, `/clock` is published and the node runs
 on `use_sim_time`; scans the node could not keep up with are dropped by its bounded queue, counted and reported.
-The summary JSON is the offline runner's (`loglio2_ros.replay.build_summary`).
+The summary JSON is the offline runner's (`loglio2_ros.offline.build_summary`).
 """
 from __future__ import annotations
 
@@ -338,7 +338,7 @@ def run_node_replay(args) -> int:
     """`loglio2 replay BAG` (no --offline): the recording through the real node; same outputs as offline."""
     from loglio2_ros.io.bags import BagError, open_bag
     from loglio2_ros.io.trajectory import write_tum
-    from loglio2_ros.replay import config_from_args, finish_run
+    from loglio2_ros.offline import config_from_args, finish_run
 
     rate = getattr(args, "rate", None)
     if rate is not None and not (math.isfinite(rate) and rate > 0):  # before any work: a one-line CLI error

@@ -2,7 +2,7 @@
 
 No ROS needed: a bag (read with rosbags, decoded to arrays) or an in-memory recording (`arrival_order`:
 the order a driver delivers its messages in) is fed to the same `Pipeline` the node uses. The replay
-through the ROS 2 node is `loglio2_ros.ros.replay`; it writes its summary with `finish_run` from here.
+through the ROS 2 node is `loglio2_ros.ros.node_replay`; it writes its summary with `finish_run` from here.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import numpy as np
 from loglio2_ros.core.config import Config, ConfigError
 from loglio2_ros.core.odometry import STAGES, Pipeline, ScanResult  # noqa: F401 (STAGES re-exported)
 
-log = logging.getLogger("loglio2_ros.replay")
+log = logging.getLogger("loglio2_ros.offline")
 
 
 def parse_overrides(items: Sequence[str]) -> Dict[str, object]:
