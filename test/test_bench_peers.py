@@ -112,7 +112,7 @@ def test_our_side_of_the_harness(tiny):
 
     # honest defaults: the default Config with the recording's sensor keys, none of its noise keys
     flat = P.sensor_params(dict(tiny.params, **{"noise_model.ranging_cov": 0.01, "common.lidar_time_offset": 0.01}))
-    assert set(flat) == set(P.SENSOR_KEYS) and not any(k.startswith("noise_model.") for k in flat)
+    assert set(flat) == set(P.SENSOR_KEYS) - {"preprocess.deskewed"} and not any(k.startswith("noise_model.") for k in flat)
     _, results, _ = run_pipeline_on_recording(tiny, Config.from_flat(flat))
     assert row["ate_rmse_m"] == pytest.approx(ate_of(results, tiny.gt)["ate_rmse_m"], rel=1e-6)
 

@@ -98,14 +98,14 @@ def test_deskewed_clouds_lie_on_the_scene_from_the_stamp_pose_alone():
     rec = generate("street", 3, 6.0, lidar="hdl32", n_cols=360, noise=False, deskewed=True)
     s = rec.scans[-1]
     assert s.time is None and s.ring is not None and len(s) == len(raw.scans[-1])
-    assert rec.params["odometry.undistort"] is False and "odometry.undistort" not in raw.params
+    assert rec.params["preprocess.deskewed"] is True and "preprocess.deskewed" not in raw.params
     r = surface_distance(world_points(rec, s, per_column=False), rec.scene)
     r_raw = surface_distance(world_points(raw, raw.scans[-1], per_column=False), raw.scene)
     assert np.median(r) < 0.004 and np.percentile(r, 95) < 0.012, (np.median(r), np.percentile(r, 95))
     assert np.percentile(r_raw, 95) > 0.08, np.percentile(r_raw, 95)
     from loglio2_ros.core.config import Config
 
-    assert Config.from_flat(rec.params).odometry.undistort is False
+    assert Config.from_flat(rec.params).preprocess.deskewed is True
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ Every system receives the same in-memory recording (`loglio2_ros.sim.generate`),
 when its sweep ends), with the undistortion information it can use, and its *published default*
 configuration (only the sensor description — scan lines, extrinsic — is filled in where the peer asks
 for it). Ours runs likewise with the default `Config` plus the sensor keys of the recording
-(`SENSOR_KEYS`: topics, LiDAR type, ring count, blind distance, extrinsic), never the generator's noise.
+(`SENSOR_KEYS`: topics, LiDAR type, ring count, blind distance, extrinsic, deskewed clouds), never the
+generator's noise.
 Each estimate is brought to the body (IMU) frame and scored with our own
 `loglio2_ros.io.trajectory.evaluate` (ATE RMSE after SE(3) alignment). Peers are optional (`pip install
 '.[bench]'`): a missing one is reported as skipped with the reason, never an error.
@@ -67,8 +68,9 @@ _MODULES = {"kiss-icp": "kiss_icp", "rko-lio": "rko_lio", "genz-lio": "genz_lio"
             "lio-sam": "evalio", "se3-lio": "se3_lio"}
 _DISTRIBUTIONS = {"dlio": "evalio", "lio-sam": "evalio"}   # peers shipped inside another package
 # the configuration keys that describe the sensors, not the estimator: all a user sets on a new recording
+# what a user sets for a new sensor; preprocess.deskewed says a driver's clouds are already motion-compensated
 SENSOR_KEYS = ("common.lid_topic", "common.imu_topic", "preprocess.lidar_type", "preprocess.scan_line",
-               "preprocess.blind", "mapping.extrinsic_T", "mapping.extrinsic_R")
+               "preprocess.blind", "mapping.extrinsic_T", "mapping.extrinsic_R", "preprocess.deskewed")
 EPOCH_S = 1_700_000_000  # integer seconds added to the sim clock for peers that expect absolute stamps
 DIVERGED_M = 2.0         # an ATE max beyond this counts as a divergence
 # the built-in recordings: every scene on the 32-beam head, the street on the 16- and 64-beam heads

@@ -75,7 +75,8 @@ def _rngs(scene, seed, n=4):
 
 def sensor_params(model: LidarModel, R_LI, t_LI, deskewed=False) -> dict:
     """The parameters a user sets for these sensors: topics, LiDAR type and geometry, blind distance,
-    extrinsic, and odometry.undistort off for clouds that are already motion-compensated."""
+    extrinsic, and preprocess.deskewed for clouds that are already motion-compensated (no times, none recovered,
+    no undistortion)."""
     p = {
         "common.lid_topic": model.topic,
         "common.imu_topic": IMU_TOPIC,
@@ -89,7 +90,7 @@ def sensor_params(model: LidarModel, R_LI, t_LI, deskewed=False) -> dict:
         "mapping.extrinsic_R": [float(x) for x in np.asarray(R_LI).reshape(-1)],
     }
     if deskewed:
-        p["odometry.undistort"] = False
+        p["preprocess.deskewed"] = True
     return p
 
 
