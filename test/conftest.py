@@ -36,3 +36,24 @@ def sim_recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim_street")
     rec = generate("street", seed=3, duration=5.0, lidar="hdl32", n_cols=600)
     return {k: str(v) for k, v in write_recording(rec, out, storage="mcap").items()}
+
+
+def capture_node_warnings(monkeypatch) -> list:
+    """The messages OdomNode logs as warnings (its rcutils logger wrapped), in order."""
+    from loglio2_ros.ros import odom_node
+
+    warnings = []
+
+    class _Log:
+        def __init__(self, real):
+            self.real = real
+
+        def warning(self, msg, *a, **k):
+            warnings.append(msg)
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    real = odom_node.OdomNode.get_logger
+    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real(self)))
+    return warnings

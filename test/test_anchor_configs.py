@@ -7,6 +7,7 @@ import logging
 import textwrap
 
 import pytest
+from conftest import capture_node_warnings
 
 from loglio2_ros.core.config import (REFERENCE_ALIASES, Config, ConfigError, load_params_yaml, param_specs,
                                      reference_key_unused)
@@ -242,20 +243,7 @@ def test_anchor_config_in_the_node(ros_context, tmp_path, monkeypatch, name):
         assert "\n" not in str(e.value)
         text = _as_ros2(text)
     p = write(tmp_path, name + ".ros2", text)
-    warned = []
-
-    class _Log:
-        def __init__(self, real):
-            self.real = real
-
-        def warning(self, msg, *a, **k):
-            warned.append(msg)
-
-        def __getattr__(self, attr):
-            return getattr(self.real, attr)
-
-    real = odom_node.OdomNode.get_logger
-    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real(self)))
+    warned = capture_node_warnings(monkeypatch)
     node = odom_node.OdomNode(context=ctx, cli_args=["--ros-args", "--params-file", str(p)])
     try:
         assert node.config.flat() == offline.flat()

@@ -12,7 +12,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from conftest import next_domain_id  # noqa: E402
+from conftest import capture_node_warnings, next_domain_id  # noqa: E402
 
 from loglio2_ros.core import so3  # noqa: E402
 from loglio2_ros.core.config import Config, ConfigError  # noqa: E402
@@ -165,20 +165,7 @@ def test_reference_and_unknown_parameters_are_logged_and_the_node_starts(ros_con
     from loglio2_ros.ros import odom_node
 
     ctx, _ = ros_context
-    warnings = []
-
-    class _Log:
-        def __init__(self, real):
-            self.real = real
-
-        def warning(self, msg, *a, **k):
-            warnings.append(msg)
-
-        def __getattr__(self, name):
-            return getattr(self.real, name)
-
-    real_get_logger = odom_node.OdomNode.get_logger
-    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real_get_logger(self)))
+    warnings = capture_node_warnings(monkeypatch)
     p = tmp_path / "ref.yaml"
     p.write_text("/**:\n  ros__parameters:\n    mapping:\n      max_cov_points_size: 1000\n      voxel_sise: 2.0\n"
                  "    log:\n      enable: false\n")

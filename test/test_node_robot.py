@@ -11,6 +11,7 @@ rclpy = pytest.importorskip("rclpy")
 
 from loglio2_ros.core import so3  # noqa: E402
 from loglio2_ros.core.config import Config, ConfigError  # noqa: E402
+from conftest import capture_node_warnings  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -49,25 +50,6 @@ def wait_for(cond, timeout=10.0):
     return False
 
 
-def captured_warnings(monkeypatch):
-    """Warnings the OdomNode logs (its rcutils logger wrapped)."""
-    from loglio2_ros.ros import odom_node
-
-    warnings = []
-
-    class _Log:
-        def __init__(self, real):
-            self.real = real
-
-        def warning(self, msg, *a, **k):
-            warnings.append(msg)
-
-        def __getattr__(self, name):
-            return getattr(self.real, name)
-
-    real = odom_node.OdomNode.get_logger
-    monkeypatch.setattr(odom_node.OdomNode, "get_logger", lambda self: _Log(real(self)))
-    return warnings
 
 
 def fake_result(rng, t=1.0, n=200):
@@ -232,7 +214,7 @@ def test_cloud_frame_mismatch_warned_once(ros_context, monkeypatch):
     from loglio2_ros.ros.odom_node import OdomNode
 
     ctx, _ = ros_context
-    warnings = captured_warnings(monkeypatch)
+    warnings = capture_node_warnings(monkeypatch)
     node = OdomNode(context=ctx, parameter_overrides=[Parameter("publish.lidar_frame", value="os_sensor")])
     try:
         from sensor_msgs.msg import PointCloud2
@@ -253,7 +235,7 @@ def test_params_file_without_a_section_for_the_node_is_warned(ros_context, monke
     from loglio2_ros.ros.odom_node import OdomNode
 
     ctx, _ = ros_context
-    warnings = captured_warnings(monkeypatch)
+    warnings = capture_node_warnings(monkeypatch)
     p = tmp_path / "p.yaml"
     p.write_text("odom_node:\n  ros__parameters:\n    mapping:\n      voxel_size: 0.5\n"
                  "laser_mapping:\n  ros__parameters:\n    max_iteration: 4\n")
@@ -335,7 +317,7 @@ def test_qos_overrides_applied_and_unknown_ones_warned(ros_context, monkeypatch)
     from loglio2_ros.ros.odom_node import OdomNode
 
     ctx, _ = ros_context
-    warnings = captured_warnings(monkeypatch)
+    warnings = capture_node_warnings(monkeypatch)
     node = OdomNode(context=ctx, cli_args=[
         "--ros-args", "-p", "qos_overrides./Odometry.publisher.reliability:=best_effort",
         "-p", "qos_overrides./handsfree/imu.subscription.depth:=50",
@@ -359,7 +341,7 @@ def test_no_data_warning_names_topic_and_publishers(ros_context, monkeypatch):
     from loglio2_ros.ros.odom_node import OdomNode
 
     ctx, domain = ros_context
-    warnings = captured_warnings(monkeypatch)
+    warnings = capture_node_warnings(monkeypatch)
     node = OdomNode(context=ctx, parameter_overrides=[Parameter("common.lid_topic", value="/livox/lidar"),
                                                       Parameter("publish.no_data_timeout", value=0.6),
                                                       Parameter("publish.diagnostics_rate", value=5.0)])
