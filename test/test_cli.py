@@ -266,3 +266,12 @@ def test_tum_output_and_eval_agree_with_summary(sim_dir, replayed, tmp_path, cap
     m = json.loads(js.read_text())
     assert abs(m["ate_rmse_m"] - s["ate_rmse_m"]) < 1e-6  # the TUM file's rounding only
     assert m["n_matched"] == s["scans_processed"]
+
+
+def test_the_cli_choices_are_the_simulators_names():
+    """`cli` keeps the scene and LiDAR names as literals (its `--help` must not import the simulator's numba
+    code); they are the simulator's own tables."""
+    from loglio2_ros import cli, sim
+
+    assert tuple(cli.SCENES) == tuple(sim.SCENES)
+    assert set(cli.LIDARS) == set(sim.LIDAR_MODELS)

@@ -5,6 +5,8 @@ Groups and key names follow LOG-LIO2 / PV-LIO / FAST-LIO2 (`common.lid_topic`, `
 keys that only this implementation has live in the groups `odometry`, `normal` and `publish`.
 Units as in the reference YAML: `noise_model.ranging_cov` is sigma_d in metres, `noise_model.angle_cov` is
 sigma_omega in degrees (converted to radians by `Config.sigma_omega_rad`), `cov_scale.*` are variances in m^2.
+Over 600 lines: every key's default, type, range and description live here, beside the one loader that reads
+them from YAML, flat dicts and ROS parameters and the tables of the reference systems' key names.
 """
 from __future__ import annotations
 

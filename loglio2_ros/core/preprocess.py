@@ -79,7 +79,8 @@ def preprocess(scan: Scan, blind, point_filter_num, n_rings, n_cols, compute_nor
     offsets if the header stamp was at the scan end -> drop points closer than `blind` (and points exactly
     at the origin, the invalid returns of organised clouds, counted with them) or farther than `max_range`
     -> keep every `point_filter_num`-th point of each ring -> sort by time.
-    Points without a normal are kept (and counted); the reference drops them. `normal_method` auto |
+    Points without a normal are kept (and counted); the reference drops them. One function (about 140
+    lines): its stages hand each other the same per-point arrays and masks, in this order. `normal_method` auto |
     ring_fals | neighbour (`neighbour_normals.choose_normal_method`: auto takes neighbour normals where the
     rings have no structure).
     """

@@ -10,6 +10,9 @@ gives, with n~ = n / delta,
 whose least-squares solution is n~ = M^-1 b with M = sum v v^T, b = sum v / rho. The normal is
 n~ / |n~|, flipped to face the sensor, median filtered per channel and renormalised.
 
+Over 600 lines: the range image, the windowed FALS sums and the median filters (a 25-element selection network
+written out) are numba kernels over one image layout, kept with the public entry point they serve.
+
 Differences from the reference, on purpose:
 - M is built from this scan's own unit vectors (no lookup tables): it is the exact least-squares
   matrix over the valid pixels of the window. The reference's "approximate" M also sums the
