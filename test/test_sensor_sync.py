@@ -106,3 +106,20 @@ def test_glitched_future_stamps_then_an_outage():
 def test_scan_span_ignores_non_finite_times():
     assert ss.scan_span(Scan(0.0, np.zeros((3, 3)), time=np.array([0.0, np.nan, 0.08]))) == 0.08
     assert ss.scan_span(Scan(0.0, np.zeros((3, 3)))) == 0.0
+
+
+def test_a_scan_without_times_waits_for_the_imu_of_its_whole_sweep():
+    """A cloud without a time field whose times the pre-processing recovers ends one sweep after its stamp: it is
+    handed out once the IMU reaches stamp + span_without_time, not at its stamp (its end would lack IMU)."""
+    import collections
+
+    sync = ss.SensorSync(0.5, 10.0, 35.0, 30.0, collections.Counter(), lambda *a: None, span_without_time=0.1)
+    assert ss.scan_span(Scan(0.0, np.zeros((3, 3))), 0.1) == 0.1
+    for t in np.arange(0.0, 1.001, 0.01):
+        sync.add_imu(float(t), np.zeros(3), np.array([0.0, 0.0, 9.81]), 1.0)
+    sync.add_scan(Scan(1.0, np.zeros((10, 3))), None)
+    assert sync.next_scan(final=False) is None  # the IMU ends at the stamp
+    for t in np.arange(1.01, 1.101, 0.01):
+        sync.add_imu(float(t), np.zeros(3), np.array([0.0, 0.0, 9.81]), 1.0)
+    scan = sync.next_scan(final=False)
+    assert scan is not None and scan.stamp == 1.0 and sync.counters["scans_imu_late"] == 0

@@ -58,8 +58,11 @@ class Pipeline:
 
     def _new_run(self) -> None:
         o = self.cfg.odometry
-        self.sync = sensor_sync.SensorSync(o.imu_wait, self.cfg.preprocess.scan_rate, o.max_gyro, o.max_acc,
-                                           self.counters, self._warn_once)
+        pp = self.cfg.preprocess
+        # a cloud without a time field whose times the pre-processing recovers ends one sweep after its stamp
+        recovered_span = 1.0 / pp.scan_rate if pp.time_from_azimuth and not pp.deskewed else 0.0
+        self.sync = sensor_sync.SensorSync(o.imu_wait, pp.scan_rate, o.max_gyro, o.max_acc, self.counters,
+                                           self._warn_once, span_without_time=recovered_span)
         self.estimator = Estimator(self.cfg, self.counters, self._warn_once)
 
     # the estimator's current values (None before initialisation)

@@ -36,10 +36,11 @@ FUTURE_RUN_OUTAGE = 3
 QUEUED, DROPPED, LOOPED = "queued", "dropped", "looped"
 
 
-def scan_span(scan: Scan) -> float:
-    """Seconds from the scan stamp to its last finite point time (0 without a time field)."""
+def scan_span(scan: Scan, without_time: float = 0.0) -> float:
+    """Seconds from the scan stamp to its last finite point time (`without_time` without a time field: the
+    sweep period when the pre-processing recovers the times from the azimuth, 0 for a deskewed cloud)."""
     if scan.time is None or len(scan.time) == 0:
-        return 0.0
+        return float(without_time)
     t = scan.time[np.isfinite(scan.time)]
     return float(max(t.max(), 0.0)) if t.size else 0.0
 
@@ -48,13 +49,15 @@ class SensorSync:
     """Buffers of one run (a reset starts a new one).
 
     imu_wait: how long (s of sensor time) a scan waits for IMU past its end; scan_rate (Hz): the scan spacing;
+    span_without_time (s): how far past its stamp a scan without a time field ends (`scan_span`);
     max_gyro (rad/s), max_acc (m/s^2, after the caller's unit scale): saturation limits per axis.
     counters: the pipeline's counter (shared); warn_once(key, msg, *args): its once-per-run warning.
     """
 
     def __init__(self, imu_wait: float, scan_rate: float, max_gyro: float, max_acc: float,
-                 counters: collections.Counter, warn_once: Callable[..., None]):
+                 counters: collections.Counter, warn_once: Callable[..., None], span_without_time: float = 0.0):
         self.imu_wait = float(imu_wait)
+        self.span_without_time = float(span_without_time)
         self.horizon = self.imu_wait + 2.0 / float(scan_rate)  # a scan this far ahead of the IMU: glitch or outage
         self.max_gyro, self.max_acc = float(max_gyro), float(max_acc)
         self.counters = counters
@@ -208,7 +211,7 @@ class SensorSync:
     def _add_late_scan(self, scan: Scan, stamp: float, back: float, t_state: Optional[float]) -> tuple:
         if any(abs(s.stamp - stamp) <= DUPLICATE_STAMP for s in self._scans):
             return self._drop_duplicate(stamp)
-        end_guess = stamp + scan_span(scan)
+        end_guess = stamp + scan_span(scan, self.span_without_time)
         t_last = t_state if t_state is not None else -np.inf
         if stamp <= self._last_taken_stamp + DUPLICATE_STAMP or end_guess <= t_last:
             self.counters["scans_dropped_out_of_order"] += 1
@@ -231,7 +234,7 @@ class SensorSync:
         if not self._scans:
             return None
         scan = self._scans[0]
-        end_guess = scan.stamp + scan_span(scan)
+        end_guess = scan.stamp + scan_span(scan, self.span_without_time)
         covered = self.last_imu_t >= end_guess
         waited_out = self._scans[-1].stamp - end_guess > self.imu_wait
         if not (covered or waited_out or final):
