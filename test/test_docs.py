@@ -160,7 +160,8 @@ def test_equation_index_lists_the_paper_and_every_citation():
     assert not unlisted, f"the code cites equations the index does not list: {unlisted}"
 
 
-@pytest.mark.parametrize("word", ["../shared", "anchors.md"])
+# the words are assembled so that this file does not itself contain them
+@pytest.mark.parametrize("word", ["../" + "shared", "anchors" + ".md"])
 def test_no_reference_outside_the_repository(word):
     files = [ROOT / "README.md"] + [f for d in ("loglio2_ros", "test", "docs") for f in (ROOT / d).rglob("*")
                                     if f.is_file() and f.suffix in (".py", ".md", ".yaml", ".txt", ".cfg")]
