@@ -275,3 +275,21 @@ def test_the_cli_choices_are_the_simulators_names():
 
     assert tuple(cli.SCENES) == tuple(sim.SCENES)
     assert set(cli.LIDARS) == set(sim.LIDAR_MODELS)
+
+
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    """`loglio2 demo` (the README's first command, shortened): simulates, runs the default mode, prints the ATE
+    and writes its outputs."""
+    import json
+
+    from loglio2_ros.cli import main
+    from loglio2_ros.core.config import DEFAULT_MODE
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--duration", "6", "--out", str(out)]) == 0
+    for name in ("estimate.tum", "summary.json", "trajectory.png", "groundtruth.tum", "params.yaml"):
+        assert (out / name).stat().st_size > 0, name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == DEFAULT_MODE and s["scans_processed"] == 60
+    assert 0 < s["ate_rmse_m"] < 0.005  # measured 0.002 m
+    assert "ATE RMSE" in capsys.readouterr().out
