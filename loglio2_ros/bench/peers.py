@@ -225,15 +225,21 @@ def _mean_p95(values) -> dict:
     return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95))}
 
 
+def _skipped(run: SystemRun, peer: str) -> bool:
+    """True (with the reason in run.skipped_reason) when the peer is not installed."""
+    ok, why = peer_status(peer)
+    if not ok:
+        run.skipped_reason = why
+    return not ok
+
+
 # ----------------------------------------------------------------------------------------------
 # KISS-ICP
 # ----------------------------------------------------------------------------------------------
 def run_kiss_icp(rec) -> SystemRun:
     """KISS-ICP (LiDAR only) with `load_config(None)` (voxel 1.0 m = max_range / 100, deskew on)."""
     run = SystemRun(name="KISS-ICP")
-    ok, why = peer_status("kiss-icp")
-    if not ok:
-        run.skipped_reason = why
+    if _skipped(run, "kiss-icp"):
         return run
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
@@ -273,9 +279,7 @@ def run_kiss_icp(rec) -> SystemRun:
 def run_rko_lio(rec) -> SystemRun:
     """RKO-LIO with `LIOConfig()` defaults, base frame = IMU (extrinsic_imu2base = I, lidar2base = T_IL)."""
     run = SystemRun(name="RKO-LIO")
-    ok, why = peer_status("rko-lio")
-    if not ok:
-        run.skipped_reason = why
+    if _skipped(run, "rko-lio"):
         return run
     from rko_lio.config import LIOConfig
     from rko_lio.lio import LIO
@@ -343,9 +347,7 @@ def _genz_default_yaml(rec) -> Path:
 def run_genz_lio(rec) -> SystemRun:
     """GenZ-LIO with its packaged default YAML for the sensor family, scan lines and extrinsic filled in."""
     run = SystemRun(name="GenZ-LIO")
-    ok, why = peer_status("genz-lio")
-    if not ok:
-        run.skipped_reason = why
+    if _skipped(run, "genz-lio"):
         return run
     import warnings
 
@@ -493,9 +495,7 @@ def _evalio_fields():
 def _run_evalio(rec, peer: str) -> SystemRun:
     cls_name, display = _EVALIO_CLASSES[peer]
     run = SystemRun(name=display)
-    ok, why = peer_status(peer)
-    if not ok:
-        run.skipped_reason = why
+    if _skipped(run, peer):
         return run
     import evalio.pipelines as pl
     from evalio._cpp.helpers import PointCloudMetadata, fill_col_row_major, pc2_to_evalio
@@ -599,9 +599,7 @@ def run_lio_sam(rec) -> SystemRun:
 def run_se3_lio(rec) -> SystemRun:
     """SE3-LIO with `SE3LIOConfig()` defaults, paired with the IMU by its own `OnlineSynchronizer`."""
     run = SystemRun(name="SE3-LIO")
-    ok, why = peer_status("se3-lio")
-    if not ok:
-        run.skipped_reason = why
+    if _skipped(run, "se3-lio"):
         return run
     from se3_lio import SE3LIO, SE3LIOConfig
     from se3_lio.online_sync import OnlineSynchronizer
